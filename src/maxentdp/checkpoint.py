@@ -1,0 +1,134 @@
+"""Atomic, verifiable checkpoints without pickle.
+
+A checkpoint is a directory ``checkpoints/step_000012345/`` with
+
+* ``agent.msgpack`` - the whole :class:`~maxentdp.agent.AgentState` (flax.serialization msgpack),
+* ``host.npz``     - replay buffer and environment physics state (numpy, no pickle),
+* ``meta.json``    - format and package version, step, host RNG and counters, SHA-256 of both files.
+
+It is written to a temporary directory, fsync-ed and renamed into place, so a crash during a save
+never touches the previous checkpoint. Loading verifies the checksums and falls back to the newest
+valid checkpoint with a warning.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+from flax import serialization
+
+from . import __version__
+from .errors import CheckpointError
+
+FORMAT_VERSION = 1
+PREFIX = "step_"
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _write(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def save(ckpt_root: Path, step: int, agent_state, host_arrays: dict, host_meta: dict, keep: int) -> Path:
+    """Write checkpoint ``step`` atomically and prune to the ``keep`` newest. Returns its path."""
+    ckpt_root = Path(ckpt_root)
+    final = ckpt_root / f"{PREFIX}{step:09d}"
+    tmp = ckpt_root / f".tmp-{PREFIX}{step:09d}-{os.getpid()}"
+    try:
+        ckpt_root.mkdir(parents=True, exist_ok=True)
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        agent_bytes = serialization.to_bytes(agent_state)
+        buf = io.BytesIO()
+        np.savez(buf, **host_arrays)
+        host_bytes = buf.getvalue()
+        _write(tmp / "agent.msgpack", agent_bytes)
+        _write(tmp / "host.npz", host_bytes)
+        meta = {"format_version": FORMAT_VERSION, "package_version": __version__, "step": int(step),
+                "sha256": {"agent.msgpack": _sha(agent_bytes), "host.npz": _sha(host_bytes)}, **host_meta}
+        _write(tmp / "meta.json", json.dumps(meta, indent=1).encode())
+        if final.exists():  # re-saving the same step (e.g. a stop right after a periodic save)
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+        fd = os.open(ckpt_root, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise CheckpointError(
+            f"Could not write the checkpoint of step {step} to {ckpt_root} ({e.strerror or e}). The run stopped "
+            "rather than train on without checkpoints; free disk space or fix the directory's permissions, then "
+            "continue with `maxentdp train --resume <run-dir>` from the last good checkpoint.") from None
+    for old in list_checkpoints(ckpt_root)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def list_checkpoints(ckpt_root: Path) -> list[Path]:
+    """Checkpoint directories, oldest first (temporary ones excluded)."""
+    root = Path(ckpt_root)
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith(PREFIX))
+
+
+def read_meta(path: Path) -> dict:
+    meta = json.loads((Path(path) / "meta.json").read_text())
+    fv = meta.get("format_version")
+    if not isinstance(fv, int):
+        raise ValueError("meta.json has no format_version")
+    if fv > FORMAT_VERSION:
+        raise CheckpointError(
+            f"Checkpoint {path} has format version {fv}, written by maxentdp {meta.get('package_version')}; this is "
+            f"maxentdp {__version__}, which reads format {FORMAT_VERSION} and older. Upgrade maxentdp to load it.")
+    return meta
+
+
+def _load_one(path: Path, target_state, with_host: bool):
+    meta = read_meta(path)
+    agent_bytes = (path / "agent.msgpack").read_bytes()
+    if _sha(agent_bytes) != meta["sha256"]["agent.msgpack"]:
+        raise ValueError("agent.msgpack checksum mismatch")
+    state = serialization.from_bytes(target_state, agent_bytes)
+    host = {}
+    if with_host:
+        host_bytes = (path / "host.npz").read_bytes()
+        if _sha(host_bytes) != meta["sha256"]["host.npz"]:
+            raise ValueError("host.npz checksum mismatch")
+        with np.load(io.BytesIO(host_bytes), allow_pickle=False) as z:
+            host = {k: z[k] for k in z.files}
+    return meta, state, host
+
+
+def load_latest(ckpt_root: Path, target_state, with_host: bool = True):
+    """(meta, agent_state, host_arrays) of the newest valid checkpoint; warns about broken ones."""
+    ckpts = list_checkpoints(ckpt_root)
+    if not ckpts:
+        raise CheckpointError(f"No checkpoint found in {ckpt_root}. The run may have stopped before its first "
+                              "save; start it again without --resume (with --overwrite to replace it).")
+    for path in reversed(ckpts):
+        try:
+            return _load_one(path, target_state, with_host)
+        except CheckpointError:
+            raise
+        except Exception as e:  # truncated, corrupted, missing file
+            warnings.warn(f"Checkpoint {path.name} is unreadable ({type(e).__name__}: {e}); trying an older one.",
+                          stacklevel=2)
+    raise CheckpointError(f"Every checkpoint in {ckpt_root} is unreadable (truncated or corrupted). Start the run "
+                          "again without --resume, with --overwrite to set the broken one aside.")

@@ -1,0 +1,168 @@
+"""The command line: ``maxentdp train | eval``. Nothing but argument parsing and dispatch."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import textwrap
+import typing
+
+from . import __version__
+from .config import PRESETS, Config, make_config
+from .errors import UserError
+
+_SKIP = {"preset"}  # handled separately
+
+
+def _ints(text: str) -> tuple:
+    try:
+        vals = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 256,256, got {text!r}")
+    return vals
+
+
+def _field_type(tp):
+    origin = typing.get_origin(tp)
+    if origin is typing.Union:
+        tp = next(a for a in typing.get_args(tp) if a is not type(None))
+    if tp is tuple or typing.get_origin(tp) is tuple:
+        return _ints
+    return tp
+
+
+def add_config_options(p: argparse.ArgumentParser) -> None:
+    hints = typing.get_type_hints(Config)
+    groups = {}
+    for f in dataclasses.fields(Config):
+        if f.name in _SKIP:
+            continue
+        tp = _field_type(hints[f.name])
+        default = f.default
+        help_ = f.metadata["help"] + (f" [paper: {','.join(map(str, default)) if isinstance(default, tuple) else default}]")
+        opt = "--" + f.name.replace("_", "-")
+        kw = dict(dest=f.name, default=argparse.SUPPRESS, help=help_)
+        if tp is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        else:
+            kw["type"] = tp
+            kw["metavar"] = {int: "INT", float: "X", str: "STR"}.get(tp, "INTS")
+            if f.metadata.get("choices"):
+                kw["choices"] = f.metadata["choices"]
+                kw.pop("metavar")
+        section = _section(f.name)
+        if section not in groups:
+            groups[section] = p.add_argument_group(section)
+        groups[section].add_argument(opt, **kw)
+
+
+def _section(name: str) -> str:
+    for prefix, sec in [("rnd", "RND exploration"), ("ucb", "UCB exploration"), ("critic", "critics"),
+                        ("eval", "evaluation, logging and checkpoints"), ("log", "evaluation, logging and checkpoints"),
+                        ("checkpoint", "evaluation, logging and checkpoints"),
+                        ("keep", "evaluation, logging and checkpoints")]:
+        if name.startswith(prefix):
+            return sec
+    if name in ("temperature", "auto_alpha", "target_entropy", "alpha_lr", "entropy_backup"):
+        return "temperature"
+    if name in ("diffusion_steps", "qne_candidates", "actor_target", "logprob_samples", "logprob_steps",
+                "logprob_rule", "actor_hidden", "time_hidden", "fourier_features", "actor_lr", "actor_lr_decay_steps"):
+        return "diffusion policy"
+    return "run and optimisation"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="maxentdp",
+        description="Online maximum-entropy RL with diffusion policies (MaxEntDP) on Gymnasium tasks.",
+        epilog="Run `maxentdp COMMAND --help` for the options of a command.")
+    p.add_argument("--version", action="version", version=f"maxentdp {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    tr = sub.add_parser(
+        "train", help="train a new run or resume one",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=textwrap.dedent("""\
+            Train MaxEntDP. Defaults are the paper's configuration (preset 'paper'); every option
+            below overrides the chosen preset. Examples:
+              maxentdp train --env HalfCheetah-v5
+              maxentdp train --env InvertedPendulum-v5 --preset fast --steps 10000 --run-dir runs/ip
+              maxentdp train --resume runs/ip [--steps 20000]"""))
+    tr.add_argument("--preset", choices=sorted(PRESETS), default=argparse.SUPPRESS,
+                    help="configuration the other options start from: 'paper' (SPEC exactly, default) or 'fast' "
+                         "(cheap, for laptops and CI; see the README)")
+    tr.add_argument("--run-dir", default=None, help="output directory (default runs/<env>-<timestamp>)")
+    tr.add_argument("--resume", metavar="RUN_DIR", default=None,
+                    help="continue the run in RUN_DIR from its newest valid checkpoint (only --steps, --eval-every, "
+                         "--eval-episodes, --eval-candidates, --log-every, --checkpoint-every and "
+                         "--keep-checkpoints may change)")
+    tr.add_argument("--overwrite", action="store_true",
+                    help="if --run-dir exists, move it aside (renamed to <dir>.old-<timestamp>) and start afresh")
+    tr.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_config_options(tr)
+
+    ev = sub.add_parser("eval", help="evaluate the newest checkpoint of a run (best-of-C actions by min target Q)")
+    ev.add_argument("run_dir", help="a run directory written by `maxentdp train`")
+    ev.add_argument("--episodes", type=int, default=None, help="episodes (default: the run's --eval-episodes)")
+    ev.add_argument("--candidates", type=int, default=None,
+                    help="candidate actions per step (default: the run's --eval-candidates; 1 = plain sample)")
+    ev.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return _dispatch(args)
+    except UserError as e:
+        print(f"maxentdp: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("maxentdp: interrupted", file=sys.stderr)
+        return 130
+
+
+def _dispatch(args) -> int:
+    from .errors import ConfigError
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
+             if hasattr(args, f.name) and f.name not in _SKIP}
+    if args.command == "train":
+        from .train import EXIT_INTERRUPTED, Interrupted, train
+        try:
+            if args.resume is not None:
+                if args.run_dir is not None and args.run_dir != args.resume:
+                    raise ConfigError("Give the run directory once: `maxentdp train --resume RUN_DIR` "
+                                      "(without --run-dir).")
+                train(Config(), run_dir=args.resume, resume=True, overrides=given, progress=not args.no_progress)
+            else:
+                cfg = make_config(getattr(args, "preset", "paper"), **given)
+                train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, progress=not args.no_progress)
+        except Interrupted as e:
+            print(f"maxentdp: stopped by signal {e.signum} at step {e.step}; a checkpoint was written. "
+                  "Continue with `maxentdp train --resume <run-dir>`.", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        return 0
+    if args.command == "eval":
+        from .train import evaluate_run
+        if args.episodes is not None and args.episodes < 1:
+            raise ConfigError(f"Invalid --episodes={args.episodes}: evaluate at least one episode.")
+        if args.candidates is not None and args.candidates < 1:
+            raise ConfigError(f"Invalid --candidates={args.candidates}: use at least 1.")
+        r = evaluate_run(args.run_dir, args.episodes, args.candidates)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(f"{r['run_dir']} step {r['step']}: return {r['return_mean']:.2f} +- {r['return_std']:.2f} over "
+                  f"{r['episodes']} episodes (mean length {r['length_mean']:.0f})")
+        return 0
+    raise AssertionError(args.command)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

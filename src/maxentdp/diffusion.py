@@ -1,0 +1,169 @@
+"""The diffusion mathematics, as pure functions (SPEC §1, §3, §4; seed §3).
+
+Nothing here knows about networks: a noise predictor is passed in as a function, so the same
+code serves the real policy, the factored fast path and the closed-form test predictors.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+T_MIN = 1e-3
+T_END = 0.9946
+S = 0.008
+
+
+def log_mean_coeff(t):
+    """log m(t) of the cosine VP schedule (SPEC §1); alpha_bar(t) = m(t)^2."""
+    return jnp.log(jnp.cos((t + S) / (1 + S) * math.pi / 2)) - math.log(math.cos(S / (1 + S) * math.pi / 2))
+
+
+def alpha_bar(t):
+    return jnp.exp(2.0 * log_mean_coeff(t))
+
+
+def logsnr_from_alpha_bar(ab):
+    """log-SNR = log(ab / (1 - ab)), so ab = sigmoid(log-SNR)."""
+    return jnp.log(ab) - jnp.log1p(-ab)
+
+
+def sampler_grid(T: int):
+    """(alpha_bar_prev, alpha_bar) of steps i = 0..T-1 on ``t_i = linspace(1e-3, T_end, T+1)``."""
+    t = jnp.linspace(T_MIN, T_END, T + 1)
+    ab = alpha_bar(t)
+    return ab[:-1], ab[1:]
+
+
+def ddpm_sample(eps_fn, key, shape, T: int):
+    """DDPM ancestral sampling with x0 clipping (SPEC §1).
+
+    ``eps_fn(a_t, i)`` predicts the noise at grid step ``i`` (an int32 tracer); ``shape`` is
+    ``(..., d)``. Runs as one ``lax.scan`` from i = T-1 down to 0 and returns actions in [-1, 1].
+    """
+    ab_prev, ab = sampler_grid(T)
+    k0, kz = jax.random.split(key)
+    x = jax.random.normal(k0, shape)
+    zs = jax.random.normal(kz, (T, *shape))
+
+    def step(x, i):
+        a, ap = ab[i], ab_prev[i]
+        eps = eps_fn(x, i)
+        x0 = jnp.clip((x - jnp.sqrt(1 - a) * eps) / jnp.sqrt(a), -1.0, 1.0)
+        b = 1.0 - a / ap
+        mean = jnp.sqrt(ap) * b / (1 - a) * x0 + jnp.sqrt(1 - b) * (1 - ap) / (1 - a) * x
+        x = mean + jnp.where(i > 0, jnp.sqrt(b), 0.0) * zs[i]
+        return x, None
+
+    x, _ = jax.lax.scan(step, x, jnp.arange(T - 1, -1, -1))
+    return jnp.clip(x, -1.0, 1.0)
+
+
+def sampler_logsnr(T: int):
+    """log-SNR at which :func:`ddpm_sample` evaluates step i (the ``alpha_bar`` end of the step)."""
+    return logsnr_from_alpha_bar(sampler_grid(T)[1])
+
+
+# --------------------------------------------------------------------------------------------
+# Log-probability estimate (seed Eq. 7)
+# --------------------------------------------------------------------------------------------
+
+def logprob_grid(T: int, rule: str = "paper"):
+    """Evaluation points ``alpha_bar_i`` and quadrature weights ``w_i`` of the Eq. 7 sum.
+
+    ``paper``: the seed's rule, step i of the sampler grid evaluated at its ``alpha_bar`` end with
+    ``w_i = (ab_prev - ab) / (2 ab (1 - ab))`` (the log-SNR width of the step over 2, to first order).
+    ``midpoint``: the same end points, an even log-SNR grid, each interval evaluated at its
+    midpoint and weighted by half its log-SNR width (the integrand of Eq. 6 per unit log-SNR is
+    ``(d*ab - E||eps - eps*||^2) / 2``).
+    """
+    if rule == "paper":
+        ab_prev, ab = sampler_grid(T)
+        return ab, (ab_prev - ab) / (2.0 * ab * (1.0 - ab))
+    if rule == "midpoint":
+        lo = logsnr_from_alpha_bar(alpha_bar(jnp.asarray(T_END)))
+        hi = logsnr_from_alpha_bar(alpha_bar(jnp.asarray(T_MIN)))
+        edges = jnp.linspace(lo, hi, T + 1)
+        mid = 0.5 * (edges[1:] + edges[:-1])
+        return jax.nn.sigmoid(mid), 0.5 * (edges[1:] - edges[:-1])
+    raise ValueError(f"unknown log-probability rule {rule!r}")
+
+
+def clipped_eps(a_t, eps_hat, ab):
+    """The noise implied by the clipped x0 estimate: (a_t - sqrt(ab) clip(x0)) / sqrt(1 - ab)."""
+    x0 = jnp.clip((a_t - jnp.sqrt(1 - ab) * eps_hat) / jnp.sqrt(ab), -1.0, 1.0)
+    return (a_t - jnp.sqrt(ab) * x0) / jnp.sqrt(1 - ab)
+
+
+def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper"):
+    """Estimate log pi(a|s) by seed Eq. 7 (SPEC §4).
+
+    ``a`` is ``(..., d)``; ``eps_fn(a_t, logsnr)`` receives ``a_t`` of shape ``(..., T, N, d)``
+    and ``logsnr`` of shape ``(T, 1)``. Returns ``(...)``.
+    """
+    d = a.shape[-1]
+    ab, w = logprob_grid(T, rule)
+    eps = jax.random.normal(key, (*a.shape[:-1], T, N, d))
+    sab = jnp.sqrt(ab)[:, None, None]
+    s1ab = jnp.sqrt(1 - ab)[:, None, None]
+    a_t = sab * a[..., None, None, :] + s1ab * eps                      # (..., T, N, d)
+    eps_hat = eps_fn(a_t, logsnr_from_alpha_bar(ab)[:, None])
+    eps_t = clipped_eps(a_t, eps_hat, ab[:, None, None])
+    err = jnp.mean(jnp.sum((eps - eps_t) ** 2, axis=-1), axis=-1)      # (..., T)
+    return -0.5 * d * math.log(2 * math.pi * math.e) + jnp.sum(w * (d * ab - err), axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Actor targets (SPEC §3)
+# --------------------------------------------------------------------------------------------
+
+def noise_actions(key, a):
+    """Step 1 of QNE: t ~ U(1e-3, T_end), a_t = sqrt(ab) a + sqrt(1 - ab) eps. Returns (a_t, ab, eps)."""
+    kt, ke = jax.random.split(key)
+    t = jax.random.uniform(kt, (*a.shape[:-1], 1), minval=T_MIN, maxval=T_END)
+    ab = alpha_bar(t)
+    eps = jax.random.normal(ke, a.shape)
+    return jnp.sqrt(ab) * a + jnp.sqrt(1 - ab) * eps, ab, eps
+
+
+def qne_candidates(key, a_t, ab, K: int):
+    """Step 2 of QNE: K clean candidates around a_t with truncated-normal noise.
+
+    ``a_0^k = (a_t + sqrt(1 - ab) eps^k) / sqrt(ab)`` with eps^k standard normal truncated so that
+    a_0^k lies in [-1, 1]^d; where the truncated draw is not finite, a clipped standard normal.
+    a_t (..., d), ab (..., 1) -> eps^k (..., K, d), a_0^k (..., K, d).
+    """
+    sab, s1ab = jnp.sqrt(ab)[..., None, :], jnp.sqrt(1 - ab)[..., None, :]
+    x = a_t[..., None, :]
+    lo = (-sab - x) / s1ab
+    hi = (sab - x) / s1ab
+    shape = (*a_t.shape[:-1], K, a_t.shape[-1])
+    k1, k2 = jax.random.split(key)
+    lo_b, hi_b = jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape)
+    eps_k = jax.random.truncated_normal(k1, lo_b, hi_b, shape)
+    fallback = jnp.clip(jax.random.normal(k2, shape), lo_b, hi_b)
+    eps_k = jnp.where(jnp.isfinite(eps_k), eps_k, fallback)
+    a0 = jnp.clip((x + s1ab * eps_k) / sab, -1.0, 1.0)
+    return eps_k, a0
+
+
+def qne_target(q_values, eps_k, alpha):
+    """Steps 3-4 of QNE (seed Eq. 4): eps* = -sum_k softmax_k(Q_k / alpha) eps^k.
+
+    q_values (..., K), eps_k (..., K, d) -> eps* (..., d), weights (..., K).
+    """
+    w = jax.nn.softmax(q_values / alpha, axis=-1)
+    return -jnp.sum(w[..., None] * eps_k, axis=-2), w
+
+
+def qsm_target(grad_q_at, ab, alpha):
+    """Q-score matching: eps* = -sqrt(1 - ab) grad_a Q(s, a_t) / alpha."""
+    return -jnp.sqrt(1 - ab) * grad_q_at / alpha
+
+
+def idem_target(grad_q_k, w, ab, alpha):
+    """iDEM: the softmax-weighted candidate gradients, eps* = -(sqrt(1-ab)/sqrt(ab)) sum_k w_k grad Q(a_0^k) / alpha."""
+    score = jnp.sum(w[..., None] * grad_q_k, axis=-2) / alpha / jnp.sqrt(ab)
+    return -jnp.sqrt(1 - ab) * score

@@ -1,0 +1,29 @@
+"""User-facing errors: one paragraph naming the problem and the fix, never a traceback."""
+
+
+class UserError(Exception):
+    """Base class of the errors the command line prints as one paragraph (exit status 2)."""
+
+    exit_code = 2
+
+
+class ConfigError(UserError):
+    """A configuration value or combination that cannot work."""
+
+
+class EnvError(UserError):
+    """An environment that cannot be trained on."""
+
+
+class RunDirError(UserError):
+    """A run directory that is missing, foreign, or would be overwritten."""
+
+
+class CheckpointError(UserError):
+    """A checkpoint that cannot be read or written."""
+
+
+class NonFiniteError(UserError):
+    """A NaN or inf appeared in training; the run stopped before saving it."""
+
+    exit_code = 3

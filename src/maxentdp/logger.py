@@ -1,0 +1,75 @@
+"""Metrics to ``metrics.csv`` (one header, every step once) and TensorBoard."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+
+EVAL_COLUMNS = ["eval/return_mean", "eval/return_std", "eval/length_mean"]
+
+
+class MetricsLogger:
+    """Appends rows with a fixed set of columns; on resume, drops rows after the checkpoint."""
+
+    def __init__(self, run_dir: Path, columns: list[str], resume_step: int | None = None, tensorboard: bool = True):
+        self.path = Path(run_dir) / "metrics.csv"
+        self.columns = ["step", *columns]
+        if resume_step is not None and self.path.exists():
+            self._truncate(resume_step)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._f = open(self.path, "a", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=self.columns, extrasaction="raise")
+        if new:
+            self._w.writeheader()
+            self._f.flush()
+        self.tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+            kw = {"purge_step": resume_step + 1} if resume_step is not None else {}
+            self.tb = SummaryWriter(logdir=str(Path(run_dir) / "tb"), flush_secs=30, **kw)
+
+    def _truncate(self, step: int) -> None:
+        """Keep the header and complete rows with step <= ``step`` (drops torn lines), atomically."""
+        with open(self.path, newline="") as f:
+            rows = list(csv.reader(f))
+        if not rows:
+            return
+        header, keep = rows[0], []
+        for r in rows[1:]:
+            if len(r) == len(header):
+                try:
+                    if int(r[0]) <= step:
+                        keep.append(r)
+                except ValueError:
+                    pass
+        tmp = self.path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            w.writerows(keep)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
+    def log(self, step: int, values: dict) -> None:
+        row = {"step": int(step)}
+        for k, v in values.items():
+            row[k] = repr(float(v))
+        self._w.writerow(row)
+        self._f.flush()
+        if self.tb is not None:
+            for k, v in values.items():
+                if math.isfinite(float(v)):
+                    self.tb.add_scalar(k, float(v), int(step))
+
+    def scalar_tb_only(self, step: int, name: str, value: float) -> None:
+        """Wall-clock quantities go to TensorBoard only, so that metrics.csv is reproducible."""
+        if self.tb is not None:
+            self.tb.add_scalar(name, float(value), int(step))
+
+    def close(self) -> None:
+        self._f.close()
+        if self.tb is not None:
+            self.tb.close()

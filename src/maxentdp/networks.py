@@ -1,0 +1,190 @@
+"""Networks as pure functions on parameter pytrees (SPEC §1-2).
+
+* the noise-prediction network ``eps_phi(s, a_t, log-SNR)``: learnable Fourier time features
+  (W ~ N(0, 0.2^2)), a mish time MLP, then a mish MLP on ``concat[a_t, s, time-embedding]``;
+* a critic ensemble ``Q_j(s, a)``: E ReLU MLPs whose parameters carry a leading ensemble axis
+  and are applied with one ``vmap``;
+* the RND target/predictor MLPs.
+
+Each network has a *reference* apply (literally the concatenation of SPEC §1) and a *factored*
+apply used on the hot paths: the first layer of ``concat[a, s, temb] @ W`` equals
+``a @ W_a + s @ W_s + temb @ W_t``, and the ``s`` and ``temb`` parts do not change across the K
+QNE candidates or the N x T log-probability samples, so they are computed once and broadcast.
+``tests/test_networks.py`` checks that both paths agree.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+
+_xavier = jax.nn.initializers.xavier_uniform()
+
+
+def mish_reference(x):
+    """mish(x) = x tanh(softplus(x)) (Misra 2019), literally."""
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+def mish(x):
+    """mish with one exp: tanh(log(1 + n)) = ((1+n)^2 - 1) / ((1+n)^2 + 1) = n(n+2) / (n(n+2) + 2), n = e^x.
+
+    Same function as :func:`mish_reference` (max abs difference ~2e-6 in float32, tested) at about
+    two thirds of the cost; for x > 20, mish(x) = x to float32 precision.
+    """
+    n = jnp.exp(jnp.minimum(x, 20.0))
+    q = n * (n + 2.0)
+    return jnp.where(x > 20.0, x, x * q / (q + 2.0))
+
+
+def dense_init(key, n_in: int, n_out: int) -> dict:
+    return {"kernel": _xavier(key, (n_in, n_out), jnp.float32), "bias": jnp.zeros((n_out,), jnp.float32)}
+
+
+def mlp_init(key, sizes: Sequence[int]) -> list:
+    keys = jax.random.split(key, len(sizes) - 1)
+    return [dense_init(k, a, b) for k, a, b in zip(keys, sizes[:-1], sizes[1:])]
+
+
+def mlp_apply(layers: list, x, act, activate_final: bool = False):
+    for i, layer in enumerate(layers):
+        x = x @ layer["kernel"] + layer["bias"]
+        if i < len(layers) - 1 or activate_final:
+            x = act(x)
+    return x
+
+
+# --------------------------------------------------------------------------------------------
+# Noise-prediction network
+# --------------------------------------------------------------------------------------------
+
+def noise_init(key, obs_dim: int, act_dim: int, hidden=(256, 256), time_hidden=(128, 128), fourier=64) -> dict:
+    kf, kt, km = jax.random.split(key, 3)
+    temb = time_hidden[-1]
+    return {
+        # Learnable Fourier features: cos and sin of 2*pi*x*W^T, W ~ N(0, 0.2^2), shape (fourier/2, 1).
+        "fourier": 0.2 * jax.random.normal(kf, (fourier // 2, 1), jnp.float32),
+        "time": mlp_init(kt, (fourier, *time_hidden)),
+        "main": mlp_init(km, (act_dim + obs_dim + temb, *hidden, act_dim)),
+    }
+
+
+def time_embedding(params: dict, logsnr):
+    """(...,) log-SNR -> (..., temb). Fourier features then an MLP with a linear last layer."""
+    f = 2.0 * jnp.pi * logsnr[..., None] * params["fourier"][:, 0]
+    x = jnp.concatenate([jnp.cos(f), jnp.sin(f)], axis=-1)
+    return mlp_apply(params["time"], x, mish)
+
+
+def noise_apply(params: dict, obs, a_t, logsnr):
+    """Reference eps_phi(s, a_t, log-SNR): the MLP on concat[a_t, s, temb] (SPEC §1).
+
+    obs (..., S), a_t (..., d), logsnr (...) broadcastable against each other's batch shape.
+    """
+    temb = time_embedding(params, logsnr)
+    shape = jnp.broadcast_shapes(obs.shape[:-1], a_t.shape[:-1], temb.shape[:-1])
+    x = jnp.concatenate([jnp.broadcast_to(a_t, shape + a_t.shape[-1:]),
+                         jnp.broadcast_to(obs, shape + obs.shape[-1:]),
+                         jnp.broadcast_to(temb, shape + temb.shape[-1:])], axis=-1)
+    return mlp_apply(params["main"], x, mish)
+
+
+def _split_first(params: dict, act_dim: int):
+    w = params["main"][0]["kernel"]
+    obs_dim = w.shape[0] - act_dim - params["time"][-1]["kernel"].shape[1]
+    return w[:act_dim], w[act_dim:act_dim + obs_dim], w[act_dim + obs_dim:]
+
+
+def noise_obs_features(params: dict, obs, act_dim: int):
+    """The observation part of the first layer plus its bias: (..., S) -> (..., H)."""
+    _, w_s, _ = _split_first(params, act_dim)
+    return obs @ w_s + params["main"][0]["bias"]
+
+
+def noise_time_features(params: dict, logsnr, act_dim: int):
+    """The time-embedding part of the first layer: (...,) -> (..., H)."""
+    _, _, w_t = _split_first(params, act_dim)
+    return time_embedding(params, logsnr) @ w_t
+
+
+def noise_head(params: dict, h0, a_t):
+    """The rest of eps_phi given the precomputed ``h0 = s@W_s + temb@W_t + b`` (broadcastable)."""
+    w_a, _, _ = _split_first(params, a_t.shape[-1])
+    x = mish(a_t @ w_a + h0)
+    return mlp_apply(params["main"][1:], x, mish)
+
+
+def noise_apply_factored(params: dict, obs, a_t, logsnr):
+    """Same value as :func:`noise_apply`, computed through the factored first layer."""
+    d = a_t.shape[-1]
+    h0 = noise_obs_features(params, obs, d) + noise_time_features(params, logsnr, d)
+    return noise_head(params, h0, a_t)
+
+
+# --------------------------------------------------------------------------------------------
+# Critic ensemble
+# --------------------------------------------------------------------------------------------
+
+def critic_init(key, n: int, obs_dim: int, act_dim: int, hidden=(256, 256)) -> list:
+    """E critics stacked on a leading axis of every leaf."""
+    return jax.vmap(lambda k: mlp_init(k, (obs_dim + act_dim, *hidden, 1)))(jax.random.split(key, n))
+
+
+def critic_apply(params: list, obs, act):
+    """Reference Q_j(s, a) for every member: (..., S), (..., d) -> (E, ...)."""
+
+    def one(p):
+        shape = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
+        x = jnp.concatenate([jnp.broadcast_to(obs, shape + obs.shape[-1:]),
+                             jnp.broadcast_to(act, shape + act.shape[-1:])], axis=-1)
+        return mlp_apply(p, x, jax.nn.relu)[..., 0]
+
+    return jax.vmap(one)(params)
+
+
+def critic_obs_features(params: list, obs):
+    """Observation part of every member's first layer plus bias: (..., S) -> (E, ..., H)."""
+    s = obs.shape[-1]
+    return jax.vmap(lambda p: obs @ p[0]["kernel"][:s] + p[0]["bias"])(params)
+
+
+def critic_head(params: list, h0, act):
+    """Q_j from precomputed observation features h0 (E, ..., H) and actions (..., d) -> (E, ...)."""
+
+    def one(p, h):
+        d = act.shape[-1]
+        x = jax.nn.relu(act @ p[0]["kernel"][-d:] + h)
+        return mlp_apply(p[1:], x, jax.nn.relu)[..., 0]
+
+    return jax.vmap(one)(params, h0)
+
+
+def critic_apply_factored(params: list, obs, act):
+    return critic_head(params, critic_obs_features(params, obs), act)
+
+
+def q_min_subset(qs, key, subset: int):
+    """Min over a random subset of ``subset`` ensemble members (REDQ); qs (E, ...) -> (...).
+
+    With ``subset == E`` (in particular the paper's two critics) this is the plain min, and no
+    randomness is used.
+    """
+    e = qs.shape[0]
+    if subset >= e:
+        return qs.min(axis=0)
+    idx = jax.random.choice(key, e, (subset,), replace=False)
+    return qs[idx].min(axis=0)
+
+
+# --------------------------------------------------------------------------------------------
+# RND
+# --------------------------------------------------------------------------------------------
+
+def rnd_init(key, obs_dim: int, hidden, embed: int) -> list:
+    return mlp_init(key, (obs_dim, *hidden, embed))
+
+
+def rnd_apply(params: list, obs):
+    return mlp_apply(params, obs, jax.nn.relu)

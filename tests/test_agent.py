@@ -1,0 +1,212 @@
+"""The agent: critic target, compile-once update, exploration extensions, save/load."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import serialization
+
+from maxentdp import diffusion as dfn
+from maxentdp import networks as nets
+from maxentdp.agent import RMS, Agent, alpha_loss, soft_target, ucb_select
+from maxentdp.config import make_config
+
+OBS, ACT = 5, 2
+TINY = dict(env="Pendulum-v1", actor_hidden=(32, 32), time_hidden=(16, 16), fourier_features=8,
+            critic_hidden=(32, 32), rnd_hidden=(32,), rnd_embed=8, batch_size=16, qne_candidates=8,
+            logprob_samples=3, logprob_steps=4, diffusion_steps=5, steps=100, start_steps=20)
+
+
+def tiny(**kw):
+    return make_config("paper", **{**TINY, **kw})
+
+
+def batch(key=0, B=16, term=None):
+    r = np.random.default_rng(key)
+    return {"obs": r.normal(size=(B, OBS)).astype(np.float32),
+            "action": r.uniform(-1, 1, (B, ACT)).astype(np.float32),
+            "reward": r.normal(size=B).astype(np.float32),
+            "next_obs": r.normal(size=(B, OBS)).astype(np.float32),
+            "terminated": (np.zeros(B) if term is None else term).astype(np.float32)}
+
+
+def test_soft_target_by_hand():
+    r = jnp.array([1.0, 2.0, -1.0])
+    term = jnp.array([0.0, 1.0, 0.0])   # the third transition was *truncated*: it still bootstraps
+    q = jnp.array([10.0, 10.0, 4.0])
+    lp = jnp.array([-2.0, 5.0, 1.0])
+    y = soft_target(r, term, q, lp, 0.5, 0.9)
+    # 1 + 0.9 (10 + 1) ; 2 (terminal) ; -1 + 0.9 (4 - 0.5)
+    np.testing.assert_allclose(y, [10.9, 2.0, 2.15], rtol=1e-6)
+    y0 = soft_target(r, term, q, lp, 0.5, 0.9, entropy_backup=False)
+    np.testing.assert_allclose(y0, [10.0, 2.0, 2.6], rtol=1e-6)
+
+
+def test_update_compiles_once_and_changes_everything():
+    ag = Agent(tiny(auto_alpha=True, rnd=True), OBS, ACT)
+    st = ag.init(jax.random.PRNGKey(0))
+    a0 = jax.tree_util.tree_map(np.asarray, st.actor)
+    c0 = jax.tree_util.tree_map(np.asarray, st.critic)
+    la0 = float(st.log_alpha)
+    for i in range(6):
+        st, m = ag.update(st, batch(i))
+    assert ag.trace_count == 1
+    assert int(st.step) == 6 and bool(m["ok"])
+    assert not np.allclose(a0["main"][0]["kernel"], st.actor["main"][0]["kernel"])
+    assert not np.allclose(c0[0]["kernel"], st.critic[0]["kernel"])
+    assert float(st.log_alpha) != la0
+    assert set(ag.metric_names()) == set(m) - {"ok"}
+
+
+def test_update_target_uses_min_of_two_target_critics():
+    # Make critic 1's target output much larger than critic 0's: the critic target must follow the min.
+    ag = Agent(tiny(entropy_backup=False), OBS, ACT)
+    st = ag.init(jax.random.PRNGKey(1))
+    tgt = jax.tree_util.tree_map(lambda x: x, st.critic_target)
+    tgt[-1]["bias"] = tgt[-1]["bias"].at[0, 0].set(100.0).at[1, 0].set(-100.0)
+    st = st.replace(critic_target=tgt)
+    b = batch(3)
+    st2, m = ag.update(st, b)
+    # target_mean = mean(r) + gamma * mean(min_j Qbar_j) ; min is member 1 (bias -100)
+    assert float(m["train/target_mean"]) < float(np.mean(b["reward"])) - 0.99 * 90
+
+
+def test_ucb_select_by_hand():
+    qs = jnp.array([[1.0, 2.0, 0.0],
+                    [1.0, 2.0, 3.0]])   # (E=2, M=3): means 1, 2, 1.5 ; stds 0, 0, 1.5
+    i0, _ = ucb_select(qs, 0.0)
+    i1, sd = ucb_select(qs, 1.0)
+    assert int(i0) == 1                  # mean only
+    assert int(i1) == 2                  # 1.5 + 1.5 > 2
+    np.testing.assert_allclose(sd, [0.0, 0.0, 1.5])
+
+
+def test_ucb_zero_is_the_baseline_and_positive_picks_the_best_candidate():
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=OBS), jnp.float32)
+    base = Agent(tiny(), OBS, ACT)
+    st = base.init(jax.random.PRNGKey(0))
+    _, a_base, info = base.act(st, obs)
+    assert info == {}
+    k = jax.random.split(st.key)[1]
+    np.testing.assert_array_equal(a_base, base.sample(st.actor, obs[None], k)[0])
+    zero = Agent(tiny(ucb_coef=0.0, critics=2), OBS, ACT)
+    np.testing.assert_array_equal(zero.act(st, obs)[1], a_base)
+
+    ucb = Agent(tiny(ucb_coef=0.7, ucb_candidates=6, critics=5), OBS, ACT)
+    st5 = ucb.init(jax.random.PRNGKey(0))
+    _, a, info = ucb.act(st5, obs)
+    k = jax.random.split(st5.key)[1]
+    cands = ucb.sample(st5.actor, jnp.broadcast_to(obs, (6, OBS)), k)
+    qs = nets.critic_apply(st5.critic, jnp.broadcast_to(obs, (6, OBS)), cands)
+    score = qs.mean(0) + 0.7 * qs.std(0)
+    np.testing.assert_allclose(a, cands[int(jnp.argmax(score))], atol=1e-6)
+    np.testing.assert_allclose(info["explore/ucb_bonus"], 0.7 * qs.std(0)[int(jnp.argmax(score))], rtol=1e-4)
+
+
+def test_alpha_gradient_by_hand():
+    logp = jnp.array([1.0, 3.0])          # entropy -2 ; target -1 -> entropy below target
+    g = jax.grad(alpha_loss)(jnp.log(0.5), logp, -1.0)
+    # dJ/dlog_alpha = -alpha * (mean(logp) + H) = -0.5 * (2 - 1)
+    np.testing.assert_allclose(g, -0.5, rtol=1e-6)
+    np.testing.assert_allclose(jax.grad(alpha_loss)(jnp.log(2.0), jnp.array([-4.0]), -1.0), 10.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("sig,direction", [(0.05, +1), (0.6, -1)])
+def test_autotuning_moves_alpha_toward_the_target_entropy(sig, direction):
+    # A 2-d Gaussian policy with the exact noise predictor: entropy d/2 log(2 pi e sig^2).
+    # sig = 0.05 -> entropy -3.2 < target -2 : alpha must rise ; sig = 0.6 -> 1.82 > -2 : alpha must fall.
+    import optax
+    mu = jnp.zeros(2)
+
+    def eps_fn(a_t, logsnr):
+        ab = jax.nn.sigmoid(logsnr)[..., None]
+        return jnp.sqrt(1 - ab) * (a_t - jnp.sqrt(ab) * mu) / (ab * sig ** 2 + 1 - ab)
+
+    a = jnp.clip(sig * jax.random.normal(jax.random.PRNGKey(0), (256, 2)), -0.99, 0.99)
+    logp = dfn.log_prob(eps_fn, jax.random.PRNGKey(1), a, 20, 20, "midpoint")
+    la = jnp.log(0.1)
+    tx = optax.adam(1e-2)
+    opt = tx.init(la)
+    for _ in range(20):
+        g = jax.grad(alpha_loss)(la, logp, -2.0)
+        u, opt = tx.update(g, opt)
+        la = la + u
+    assert np.sign(float(la) - np.log(0.1)) == direction
+
+
+def test_rms_update_matches_numpy():
+    r = np.random.default_rng(0)
+    x1, x2 = r.normal(2.0, 3.0, (50, 3)), r.normal(-1.0, 0.5, (70, 3))
+    rms = RMS.create((3,)).update(jnp.asarray(x1)).update(jnp.asarray(x2))
+    allx = np.concatenate([x1, x2])
+    np.testing.assert_allclose(rms.mean, allx.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(rms.var, allx.var(0), rtol=1e-3)
+    np.testing.assert_allclose(rms.count, 120.0001, rtol=1e-6)
+
+
+def test_rnd_bonus_falls_on_seen_observations_and_target_is_fixed():
+    ag = Agent(tiny(rnd=True, rnd_norm="none", rnd_lr=1e-3), OBS, ACT)
+    st = ag.init(jax.random.PRNGKey(0))
+    rs = st.rnd
+    tgt0 = jax.tree_util.tree_map(np.asarray, rs.target)
+    r = np.random.default_rng(0)
+    seen = jnp.asarray(r.normal(size=(64, OBS)), jnp.float32)
+    novel = jnp.asarray(r.normal(size=(64, OBS)) + 4.0, jnp.float32)
+    step = jax.jit(ag._rnd_step)
+    _, b_first, _ = step(rs, seen)
+    for _ in range(300):
+        rs, b, _ = step(rs, seen)
+    _, b_novel, _ = jax.jit(lambda s, o: ag._rnd_step(s, o))(rs, novel)
+    assert float(b.mean()) < 0.3 * float(b_first.mean())
+    assert float(b_novel.mean()) > 3 * float(b.mean())
+    for x, y in zip(jax.tree_util.tree_leaves(tgt0), jax.tree_util.tree_leaves(rs.target)):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_allclose(rs.obs_rms.mean, np.asarray(seen).mean(0), atol=1e-3)
+
+
+def test_rnd_std_normalisation_divides_by_running_std():
+    ag = Agent(tiny(rnd=True, rnd_norm="std"), OBS, ACT)
+    st = ag.init(jax.random.PRNGKey(0))
+    obs = jnp.asarray(np.random.default_rng(1).normal(size=(32, OBS)), jnp.float32)
+    new, bonus, m = ag._rnd_step(st.rnd, obs)
+    raw = m["explore/rnd_bonus_raw"]
+    np.testing.assert_allclose(bonus.mean(), raw / np.sqrt(float(new.bonus_rms.var) + 1e-8), rtol=1e-4)
+
+
+SAVE_LOAD = textwrap.dedent("""
+    import sys, json, jax, numpy as np
+    from flax import serialization
+    sys.path.insert(0, {tests!r})
+    from test_agent import tiny, batch, OBS, ACT
+    from maxentdp.agent import Agent
+    ag = Agent(tiny(auto_alpha=True, rnd=True), OBS, ACT)
+    st = serialization.from_bytes(ag.init(jax.random.PRNGKey(9)), open({path!r}, 'rb').read())
+    _, a, _ = ag.act(st, jax.numpy.ones(OBS))
+    st, m = ag.update(st, batch(7))
+    print(json.dumps({{"a": np.asarray(a).tolist(), "crit": float(m["train/critic_loss"]),
+                      "k": np.asarray(st.actor["main"][0]["kernel"]).ravel()[:5].tolist()}}))
+""")
+
+
+def test_save_load_in_a_fresh_process_gives_the_same_action_and_update(tmp_path):
+    ag = Agent(tiny(auto_alpha=True, rnd=True), OBS, ACT)
+    st = ag.init(jax.random.PRNGKey(0))
+    for i in range(3):
+        st, _ = ag.update(st, batch(i))
+    path = tmp_path / "agent.msgpack"
+    path.write_bytes(serialization.to_bytes(st))
+    _, a, _ = ag.act(st, jnp.ones(OBS))
+    st2, m = ag.update(st, batch(7))
+    import os
+    out = subprocess.run([sys.executable, "-c", SAVE_LOAD.format(tests=os.path.dirname(__file__), path=str(path))],
+                         capture_output=True, text=True, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(got["a"], np.float32))
+    assert got["crit"] == float(m["train/critic_loss"])
+    np.testing.assert_array_equal(np.asarray(st2.actor["main"][0]["kernel"]).ravel()[:5],
+                                  np.asarray(got["k"], np.float32))
