@@ -140,7 +140,7 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
         run_dir = Path(run_dir)
         cfg = merge_resume_config(read_run_config(run_dir), overrides or {})
     validate(cfg)
-    cfg = cfg.resolved()
+    given, cfg = cfg, cfg.resolved()
     env = envs.make_env(cfg.env)
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg.env)
     if not resume:
@@ -153,7 +153,9 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
               f"| run dir {run_dir}", file=sys.stderr)
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    info = {"config": cfg.to_dict(), "package_version": __version__, **git_commit(),
+    # "config" keeps defaults that depend on other fields unresolved (buffer_size follows --steps when a
+    # run is extended); "resolved" is what this run uses.
+    info = {"config": given.to_dict(), "resolved": cfg.to_dict(), "package_version": __version__, **git_commit(),
             "obs_dim": obs_dim, "act_dim": act_dim, "jax_version": jax.__version__}
     (run_dir / RUN_MARKER).write_text(json.dumps(info, indent=1))
 

@@ -1,0 +1,92 @@
+"""The host loop: truncation vs termination, determinism, resume equality, run-dir contents."""
+
+import csv
+import json
+
+import jax
+import numpy as np
+import pytest
+from flax import serialization
+
+from maxentdp import checkpoint as ckpt
+from maxentdp.config import make_config
+from maxentdp.errors import RunDirError
+from maxentdp.train import train
+
+TINY = dict(actor_hidden=(32, 32), time_hidden=(16, 16), fourier_features=8, critic_hidden=(32, 32),
+            batch_size=16, qne_candidates=8, logprob_samples=3, logprob_steps=4, diffusion_steps=5,
+            start_steps=50, eval_every=100, eval_episodes=2, eval_candidates=3, log_every=50,
+            checkpoint_every=100)
+
+
+def cfg(**kw):
+    return make_config("paper", **{**TINY, "env": "InvertedPendulum-v5", "steps": 300, **kw})
+
+
+def latest_agent_bytes(run_dir):
+    return (ckpt.list_checkpoints(run_dir / "checkpoints")[-1] / "agent.msgpack").read_bytes()
+
+
+def test_truncation_is_not_termination(tmp_path):
+    import broken_envs  # noqa: F401  registers Truncating-v0
+    from maxentdp import envs
+    from maxentdp.replay import ReplayBuffer
+    c = cfg(env="Truncating-v0", steps=120, eval_episodes=0)
+    train(c, tmp_path / "run", progress=False, quiet=True)
+    meta = json.loads((ckpt.list_checkpoints(tmp_path / "run" / "checkpoints")[-1] / "meta.json").read_text())
+    with np.load(ckpt.list_checkpoints(tmp_path / "run" / "checkpoints")[-1] / "host.npz") as z:
+        obs, nobs, term, act = z["replay/obs"], z["replay/next_obs"], z["replay/terminated"], z["replay/action"]
+    # step 7 of an episode whose first action was positive terminated; step 5 of the others truncated.
+    ends7 = nobs[:, 0] == 7
+    truncated = np.zeros(len(obs), bool)
+    truncated[:-1] = (nobs[:-1, 0] == 5) & (obs[1:, 0] == 0)   # the next stored step starts a new episode
+    assert ends7.any() and truncated.sum() > 5
+    assert np.all(term[ends7] == 1.0)
+    assert np.all(term[truncated] == 0.0)   # truncations bootstrap ...
+    assert np.all(term[~ends7] == 0.0)      # ... like every other non-terminal step
+    assert np.all(obs[1:][ends7[:-1], 0] == 0)   # after a termination the next episode starts afresh
+    # (the very last stored step may or may not have ended an episode: no next step to tell)
+    assert meta["host"]["episodes"] - int(ends7.sum() + truncated.sum()) in (0, 1)
+
+
+def test_run_dir_contents_and_metrics(tmp_path):
+    rd = tmp_path / "run"
+    s = train(cfg(rnd=True, auto_alpha=True), rd, progress=False, quiet=True)
+    info = json.loads((rd / "config.json").read_text())
+    assert info["config"]["env"] == "InvertedPendulum-v5" and info["resolved"]["temperature"] == 0.05
+    assert info["package_version"] and "git_commit" in info
+    rows = list(csv.DictReader(open(rd / "metrics.csv")))
+    steps = [int(r["step"]) for r in rows]
+    assert steps == sorted(steps)
+    ev = [r for r in rows if r["eval/return_mean"]]
+    assert [int(r["step"]) for r in ev] == [100, 200, 300]
+    assert all(float(r["eval/return_std"]) >= 0 for r in ev)
+    tr = [r for r in rows if r["train/critic_loss"]]
+    assert tr and all(r["temperature/alpha"] and r["explore/rnd_bonus"] for r in tr)
+    assert list((rd / "tb").glob("events.out.tfevents.*"))
+    assert [p.name for p in ckpt.list_checkpoints(rd / "checkpoints")] == ["step_000000200", "step_000000300"]
+    assert s["compiles"] == 1
+
+
+def test_same_seed_same_run_different_seed_differs(tmp_path):
+    a = train(cfg(steps=200), tmp_path / "a", progress=False, quiet=True)
+    b = train(cfg(steps=200), tmp_path / "b", progress=False, quiet=True)
+    c = train(cfg(steps=200, seed=1), tmp_path / "c", progress=False, quiet=True)
+    assert (tmp_path / "a/metrics.csv").read_text() == (tmp_path / "b/metrics.csv").read_text()
+    assert latest_agent_bytes(tmp_path / "a") == latest_agent_bytes(tmp_path / "b")
+    assert latest_agent_bytes(tmp_path / "a") != latest_agent_bytes(tmp_path / "c")
+
+
+@pytest.mark.parametrize("extra", [{}, {"rnd": True, "auto_alpha": True, "critics": 3, "ucb_coef": 0.5}])
+def test_resume_continues_exactly(tmp_path, extra):
+    full = train(cfg(**extra), tmp_path / "full", progress=False, quiet=True)
+    train(cfg(steps=200, **extra), tmp_path / "part", progress=False, quiet=True)
+    train(cfg(), tmp_path / "part", resume=True, overrides={"steps": 300}, progress=False, quiet=True)
+    assert latest_agent_bytes(tmp_path / "full") == latest_agent_bytes(tmp_path / "part")
+    assert (tmp_path / "full/metrics.csv").read_text() == (tmp_path / "part/metrics.csv").read_text()
+
+
+def test_resume_refuses_structural_change(tmp_path):
+    train(cfg(steps=200), tmp_path / "r", progress=False, quiet=True)
+    with pytest.raises(RunDirError, match="critics: 2 -> 4"):
+        train(cfg(), tmp_path / "r", resume=True, overrides={"critics": 4}, progress=False, quiet=True)
