@@ -107,6 +107,7 @@ class Agent:
         ref = paper_temperature(c.env)
         self.alpha_ref = float(ref if ref is not None else c.temperature)
         self.trace_count = 0
+        self.chunk_logprob = True
         self.update = jax.jit(self._update, donate_argnums=0)
         self.act = jax.jit(self._act)
         self.act_eval = jax.jit(self._act_eval)
@@ -142,10 +143,17 @@ class Agent:
     def log_prob(self, actor, obs, a, key):
         """log pi(a|s) by seed Eq. 7. obs (B, S), a (B, d) -> (B,)."""
         c, d = self.cfg, self.act_dim
-        h_obs = nets.noise_obs_features(actor, obs, d)[..., None, None, :]     # (B, 1, 1, H)
+        h_obs = nets.noise_obs_features(actor, obs, d)[..., None, :]           # (B, 1, H)
 
         def eps_fn(a_t, logsnr):                                                # (B,T,N,d), (T,1)
-            return nets.noise_head(actor, h_obs + nets.noise_time_features(actor, logsnr, d), a_t)
+            h_t = nets.noise_time_features(actor, logsnr, d)                    # (T, 1, H)
+            if not self.chunk_logprob:
+                return nets.noise_head(actor, h_obs[..., None, :, :] + h_t, a_t)
+            # One grid step at a time (lax.map): the (B*N, H) activations stay in cache instead of
+            # streaming (B*T*N, H) through memory; same values (tests/test_agent.py).
+            out = jax.lax.map(lambda x: nets.noise_head(actor, h_obs + x[1], x[0]),
+                              (jnp.moveaxis(a_t, -3, 0), h_t))                  # (T, B, N, d)
+            return jnp.moveaxis(out, 0, -3)
 
         return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule)
 
