@@ -210,3 +210,45 @@ def test_save_load_in_a_fresh_process_gives_the_same_action_and_update(tmp_path)
     assert got["crit"] == float(m["train/critic_loss"])
     np.testing.assert_array_equal(np.asarray(st2.actor["main"][0]["kernel"]).ravel()[:5],
                                   np.asarray(got["k"], np.float32))
+
+
+def test_chunked_logprob_equals_the_unchunked_reference():
+    ag = Agent(tiny(logprob_samples=5, logprob_steps=6), OBS, ACT)
+    st = ag.init(jax.random.PRNGKey(0))
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(7, OBS)), jnp.float32)
+    a = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (7, ACT)), jnp.float32)
+    ag.chunk_logprob = True
+    fast = ag.log_prob(st.actor, obs, a, jax.random.PRNGKey(2))
+    ag.chunk_logprob = False
+    plain = ag.log_prob(st.actor, obs, a, jax.random.PRNGKey(2))
+    # and both against the literal reference: concat-input network and the same noise
+    ref = dfn.log_prob(lambda x, l: nets.noise_apply(st.actor, obs[:, None, None, :], x, l),
+                       jax.random.PRNGKey(2), a, 5, 6, "paper")
+    np.testing.assert_allclose(fast, plain, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(fast, ref, rtol=1e-5, atol=1e-4)
+
+
+def test_fast_sampler_equals_the_reference_network():
+    ag = Agent(tiny(), OBS, ACT)
+    st = ag.init(jax.random.PRNGKey(0))
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(9, OBS)), jnp.float32)
+    T = ag.cfg.diffusion_steps
+    ls = dfn.sampler_logsnr(T)
+    ref = dfn.ddpm_sample(lambda x, i: nets.noise_apply(st.actor, obs, x, jnp.full(x.shape[:-1], ls[i])),
+                          jax.random.PRNGKey(4), (9, ACT), T)
+    np.testing.assert_allclose(ag.sample(st.actor, obs, jax.random.PRNGKey(4)), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("K", [16, 2048])   # 2048 candidates -> blocks of 4 states (the chunked path)
+def test_qne_fast_path_equals_reference(K):
+    ag = Agent(tiny(qne_candidates=K), OBS, ACT)
+    assert (ag.qne_chunk(16, K) < 16) == (K == 2048)
+    st = ag.init(jax.random.PRNGKey(0))
+    b = batch(1)
+    obs, act = jnp.asarray(b["obs"]), jnp.asarray(b["action"])
+    a_t, ab, _ = dfn.noise_actions(jax.random.PRNGKey(5), act)
+    fast, _ = ag._actor_target(st.critic_target, obs, a_t, ab, 0.05, jax.random.PRNGKey(6), jax.random.PRNGKey(7))
+    eps_k, a0 = dfn.qne_candidates(jax.random.PRNGKey(6), a_t, ab, K)
+    q = nets.critic_apply(st.critic_target, obs[:, None, :], a0).min(axis=0)
+    ref, _ = dfn.qne_target(q, eps_k, 0.05)
+    np.testing.assert_allclose(fast, ref, rtol=1e-4, atol=1e-5)

@@ -108,6 +108,7 @@ class Agent:
         self.alpha_ref = float(ref if ref is not None else c.temperature)
         self.trace_count = 0
         self.chunk_logprob = True
+        self.chunk_qne = True
         self.update = jax.jit(self._update, donate_argnums=0)
         self.act = jax.jit(self._act)
         self.act_eval = jax.jit(self._act_eval)
@@ -156,6 +157,13 @@ class Agent:
             return jnp.moveaxis(out, 0, -3)
 
         return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule)
+
+    def qne_chunk(self, B: int, K: int) -> int:
+        """States per block of the QNE critic evaluation: the largest divisor of B with <= 8192 rows."""
+        if not self.chunk_qne:
+            return B
+        target = max(1, 8192 // K)
+        return max(d for d in range(1, min(B, target) + 1) if B % d == 0)
 
     def q_reduce(self, qs, key):
         """The ensemble rule of the critic target and the QNE weights: min over a random subset."""
@@ -284,13 +292,20 @@ class Agent:
         eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, c.qne_candidates)                 # (B, K, d)
         h = nets.critic_obs_features(target_params, obs)[:, :, None, :]                  # (E, B, 1, H)
 
-        def q_cand(a):
-            return self.q_reduce(nets.critic_head(target_params, h, a), k_sub)            # (B, K)
+        def q_cand(h, a):
+            return self.q_reduce(nets.critic_head(target_params, h, a), k_sub)            # (b, K)
 
-        qk = q_cand(a0)
+        B, K = a0.shape[0], a0.shape[1]
+        bc = self.qne_chunk(B, K)
+        if bc < B:
+            # Blocks of bc states (about 8k candidate rows) at a time: activations stay in cache.
+            hs = jnp.moveaxis(h.reshape(h.shape[0], B // bc, bc, 1, h.shape[-1]), 1, 0)   # (n, E, bc, 1, H)
+            qk = jax.lax.map(lambda x: q_cand(*x), (hs, a0.reshape(B // bc, bc, K, -1))).reshape(B, K)
+        else:
+            qk = q_cand(h, a0)
         eps_star, w = dfn.qne_target(qk, eps_k, alpha)
         if c.actor_target == "idem":
-            gk = jax.grad(lambda a: q_cand(a).sum())(a0)
+            gk = jax.grad(lambda a: q_cand(h, a).sum())(a0)
             eps_star = dfn.idem_target(gk, w, ab, alpha)
         return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
 
