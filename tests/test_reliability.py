@@ -73,3 +73,149 @@ def test_corrupted_latest_checkpoint_falls_back_with_a_warning(tmp_path):
                        capture_output=True, text=True, env=os.environ.copy(), timeout=300)
     assert r.returncode == 0, r.stderr
     assert "unreadable" in r.stderr and "step 100" in r.stdout
+
+
+# ---------------------------------------------------------------------------------------------
+# Faults injected in-process
+# ---------------------------------------------------------------------------------------------
+
+import errno  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import broken_envs  # noqa: E402,F401  (registers the broken environments)
+from maxentdp.config import make_config  # noqa: E402
+from maxentdp.errors import CheckpointError, NonFiniteError  # noqa: E402
+from maxentdp.train import train  # noqa: E402
+
+TINY = dict(actor_hidden=(32, 32), time_hidden=(16, 16), fourier_features=8, critic_hidden=(32, 32),
+            batch_size=16, qne_candidates=8, logprob_samples=3, logprob_steps=4, diffusion_steps=5,
+            start_steps=50, eval_every=100, eval_episodes=0, log_every=50, checkpoint_every=50)
+
+
+def cfg(env, **kw):
+    return make_config("paper", **{**TINY, "env": env, "steps": 300, **kw})
+
+
+def assert_checkpoints_finite(rd):
+    from maxentdp.agent import Agent
+    ag = Agent(cfg("Good-v0"), 3, 2)
+    for path in ckpt.list_checkpoints(rd / "checkpoints"):
+        _, st, _ = ckpt._load_one(path, ag.init(jax.random.PRNGKey(0)), with_host=False)
+        assert bool(ag.all_finite(st)), path
+
+
+@pytest.mark.parametrize("env,what", [("NaNReward-v0", "non-finite reward at step 130"),
+                                      ("NaNObs-v0", "non-finite observation at step 3")])
+def test_non_finite_environment_output_stops_the_run(tmp_path, env, what):
+    with pytest.raises(NonFiniteError, match=what):
+        train(cfg(env, start_steps=20), tmp_path / "r", progress=False, quiet=True)
+    names = [p.name for p in ckpt.list_checkpoints(tmp_path / "r" / "checkpoints")]
+    assert all(int(n.split("_")[1]) < 130 for n in names)
+
+
+def test_overflowing_loss_stops_within_one_update_and_no_bad_checkpoint(tmp_path):
+    rd = tmp_path / "r"
+    with pytest.raises(NonFiniteError) as e:
+        train(cfg("HugeReward-v0", critic_lr=1.0), rd, progress=False, quiet=True)
+    msg = str(e.value)
+    assert "train/critic_loss" in msg or "critic" in msg, msg
+    step = int(msg.split("update of step ")[1].split(":")[0])
+    assert 130 <= step <= 132, msg              # the first update that saw the reward, plus one
+    assert [p.name for p in ckpt.list_checkpoints(rd / "checkpoints")] == ["step_000000050", "step_000000100"]
+    assert_checkpoints_finite(rd)
+
+
+def test_nonfinite_report_names_the_ensemble_member():
+    from maxentdp.agent import Agent
+    from maxentdp.train import _nonfinite_report
+    ag = Agent(cfg("Good-v0", critics=3), 3, 2)
+    st = ag.init(jax.random.PRNGKey(0))
+    crit = jax.tree_util.tree_map(lambda x: x, st.critic)
+    crit[1]["kernel"] = crit[1]["kernel"].at[2, 0, 0].set(jnp.nan)
+    rep = _nonfinite_report({"train/actor_loss": np.float32(np.inf)}, st.replace(critic=crit))
+    assert "train/actor_loss" in rep and "critic" in rep and "member(s) [2]" in rep
+
+
+def test_unwritable_checkpoint_stops_with_a_clear_error(tmp_path, monkeypatch):
+    rd = tmp_path / "r"
+    real = ckpt._write
+    calls = {"n": 0}
+
+    def full_disk(path, data):
+        calls["n"] += 1
+        if calls["n"] > 3:   # the first checkpoint (3 files) succeeds, then the disk is "full"
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(path, data)
+
+    monkeypatch.setattr(ckpt, "_write", full_disk)
+    with pytest.raises(CheckpointError, match="No space left on device"):
+        train(cfg("Good-v0"), rd, progress=False, quiet=True)
+    assert [p.name for p in ckpt.list_checkpoints(rd / "checkpoints")] == ["step_000000050"]
+    assert not [p for p in (rd / "checkpoints").iterdir() if p.name.startswith(".tmp")]
+
+
+def test_a_crash_mid_save_leaves_the_previous_checkpoint_usable(tmp_path):
+    rd = tmp_path / "r"
+    train(cfg("InvertedPendulum-v5", steps=100), rd, progress=False, quiet=True)
+    # what a crash during the next save leaves behind: a partial temporary directory
+    tmp = rd / "checkpoints" / ".tmp-step_000000150-999"
+    tmp.mkdir()
+    (tmp / "agent.msgpack").write_bytes(b"\x00" * 10)
+    assert ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000100"
+    train(cfg("InvertedPendulum-v5"), rd, resume=True, overrides={"steps": 150}, progress=False, quiet=True)
+    assert ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000150"
+
+
+FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "run_v1")
+
+
+def test_committed_format_1_checkpoint_still_loads():
+    from maxentdp.train import evaluate_run
+    r = evaluate_run(FIXTURE, episodes=1)
+    assert r["step"] == 60 and np.isfinite(r["return_mean"])
+    meta = ckpt.read_meta(ckpt.list_checkpoints(os.path.join(FIXTURE, "checkpoints"))[-1])
+    assert meta["format_version"] == 1 and meta["package_version"]
+
+
+def test_a_newer_checkpoint_format_is_refused_clearly(tmp_path):
+    import json
+    import shutil
+    rd = tmp_path / "run"
+    shutil.copytree(FIXTURE, rd)
+    latest = ckpt.list_checkpoints(rd / "checkpoints")[-1]
+    meta = json.loads((latest / "meta.json").read_text())
+    meta["format_version"] = 99
+    (latest / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="format version 99.*Upgrade maxentdp"):
+        from maxentdp.train import evaluate_run
+        evaluate_run(rd, episodes=1)
+
+
+def test_checkpoints_hold_no_pickles():
+    for path in ckpt.list_checkpoints(os.path.join(FIXTURE, "checkpoints")):
+        with np.load(path / "host.npz", allow_pickle=False) as z:
+            assert all(z[k].dtype != object for k in z.files)
+
+
+BROKEN = [("Good-v0", 0, "ready for maxentdp train"),
+          ("ResetNoInfo-v0", 2, "(observation, info dict)"),
+          ("OldStepApi-v0", 2, "Split the old `done`"),
+          ("Unseeded-v0", 2, "does not seed its randomness"),
+          ("WrongShape-v0", 2, "declares (3,)"),
+          ("WrongDtype-v0", 2, "dtype int64"),
+          ("NaNObs-v0", 2, "contains NaN or inf"),
+          ("CartPole-v1", 2, "Discrete action space"),
+          ("ImageObs-v0", 2, "flat (1-D) Box")]
+
+
+@pytest.mark.parametrize("env,rc,msg", BROKEN, ids=[b[0] for b in BROKEN])
+def test_check_env_gives_each_broken_env_its_message(env, rc, msg):
+    r = subprocess.run([sys.executable, "-m", "maxentdp.cli", "check-env", f"broken_envs:{env}"
+                        if env not in ("CartPole-v1",) else env, "--steps", "60"],
+                       capture_output=True, text=True, env=os.environ.copy(), timeout=120)
+    assert r.returncode == rc, r.stdout + r.stderr
+    assert msg in r.stdout, r.stdout
+    assert "Traceback" not in r.stdout + r.stderr

@@ -90,3 +90,52 @@ def test_resume_refuses_structural_change(tmp_path):
     train(cfg(steps=200), tmp_path / "r", progress=False, quiet=True)
     with pytest.raises(RunDirError, match="critics: 2 -> 4"):
         train(cfg(), tmp_path / "r", resume=True, overrides={"critics": 4}, progress=False, quiet=True)
+
+
+def tb_tags(run_dir):
+    """Scalar tags in the TensorBoard event files (TFRecord framing, tensorboardX's protobufs)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+    tags = set()
+    for f in (run_dir / "tb").glob("events.out.tfevents.*"):
+        data = f.read_bytes()
+        i = 0
+        while i + 12 <= len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            ev = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            tags.update(v.tag for v in ev.summary.value)
+            i += 12 + n + 4
+    return tags
+
+
+VARIANTS = {
+    "auto-alpha": ({"auto_alpha": True}, ["temperature/alpha", "temperature/alpha_loss", "temperature/alpha_ratio",
+                                          "train/entropy"]),
+    "rnd": ({"rnd": True}, ["explore/rnd_bonus", "explore/rnd_bonus_raw", "explore/rnd_loss"]),
+    "ucb": ({"critics": 5, "ucb_coef": 0.1}, ["explore/ucb_bonus", "explore/q_std"]),
+    "all-three": ({"auto_alpha": True, "rnd": True, "critics": 5, "ucb_coef": 0.1},
+                  ["temperature/alpha_loss", "explore/rnd_bonus", "explore/ucb_bonus", "explore/q_std"]),
+}
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
+    extra, names = VARIANTS[name]
+    rd = tmp_path / name
+    train(cfg(steps=200, **extra), rd, progress=False, quiet=True)
+    rows = list(csv.DictReader(open(rd / "metrics.csv")))
+    # rows after the first policy-driven log window (the UCB bonus needs acting steps in its window)
+    trained = [r for r in rows if r["train/critic_loss"] and int(r["step"]) > TINY["start_steps"]]
+    assert trained
+    for n in names:
+        assert all(r[n] != "" and np.isfinite(float(r[n])) for r in trained), n
+    assert set(names) <= tb_tags(rd)
+    if "ucb_coef" in extra:
+        assert float(trained[-1]["explore/ucb_bonus"]) > 0
+    if "auto_alpha" in extra:
+        alphas = {r["temperature/alpha"] for r in trained}
+        assert len(alphas) > 1                      # the temperature moves
+    train(cfg(), rd, resume=True, overrides={"steps": 300}, progress=False, quiet=True)
+    rows = list(csv.DictReader(open(rd / "metrics.csv")))
+    assert int(rows[-1]["step"]) == 300 and ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000300"

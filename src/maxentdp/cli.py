@@ -109,6 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--candidates", type=int, default=None,
                     help="candidate actions per step (default: the run's --eval-candidates; 1 = plain sample)")
     ev.add_argument("--json", action="store_true", help="print the result as one JSON object")
+
+    ce = sub.add_parser("check-env", help="validate an environment before a long run")
+    ce.add_argument("env_id", help="a Gymnasium id (use module:Id-v0 to import the module that registers it)")
+    ce.add_argument("--steps", type=int, default=200, help="random steps of each test rollout")
     return p
 
 
@@ -161,6 +165,15 @@ def _dispatch(args) -> int:
             print(f"{r['run_dir']} step {r['step']}: return {r['return_mean']:.2f} +- {r['return_std']:.2f} over "
                   f"{r['episodes']} episodes (mean length {r['length_mean']:.0f})")
         return 0
+    if args.command == "check-env":
+        from .envs import check_env
+        results = check_env(args.env_id, args.steps)
+        for name, ok, msg in results:
+            print(f"[{'ok' if ok else 'FAIL'}] {name}: {msg}")
+        if all(ok for _, ok, _ in results):
+            print(f"{args.env_id}: ready for maxentdp train")
+            return 0
+        return 2
     raise AssertionError(args.command)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import gymnasium as gym
@@ -15,7 +16,8 @@ def make_env(env_id: str) -> gym.Env:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            env = gym.make(env_id)
+            # maxentdp checks the env itself (here and in `maxentdp check-env`), with its own messages.
+            env = gym.make(env_id, disable_env_checker=True)
     except gym.error.Error as e:  # NameNotFound, VersionNotFound, NamespaceNotFound, ...
         raise EnvError(
             f"Unknown environment id {env_id!r} ({e}). Check the spelling and version (the MuJoCo tasks are "
@@ -104,3 +106,91 @@ def set_state(env, meta: dict, arrays: dict) -> bool:
     if tl is not None and meta.get("elapsed_steps") is not None:
         tl._elapsed_steps = meta["elapsed_steps"]
     return True
+
+
+# --------------------------------------------------------------------------------------------
+# maxentdp check-env
+# --------------------------------------------------------------------------------------------
+
+def check_env(env_id: str, steps: int = 200) -> list[tuple[str, bool, str]]:
+    """Validate an environment before a long run: [(check, passed, message)], stopping at the first
+    failure that makes later checks meaningless."""
+    out: list[tuple[str, bool, str]] = []
+
+    def fail(name, msg):
+        out.append((name, False, msg))
+        return out
+
+    try:
+        env = make_env(env_id)
+    except EnvError as e:
+        return fail("spaces", str(e))
+    out.append(("spaces", True, f"observation {env.observation_space}, action {env.action_space} "
+                                "(rescaled to [-1, 1])"))
+    obs_space = env.observation_space
+
+    def rollout(seed):
+        r = env.reset(seed=seed)
+        if not (isinstance(r, tuple) and len(r) == 2 and isinstance(r[1], dict)):
+            raise _Bad("reset", f"reset() returned {type(r).__name__} of length {len(r) if isinstance(r, tuple) else '-'};"
+                                " Gymnasium >= 0.26 envs return (observation, info dict). Update the env's reset().")
+        obs_list = [r[0]]
+        rng = np.random.default_rng(seed)
+        for _ in range(steps):
+            s = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+            if not (isinstance(s, tuple) and len(s) == 5):
+                raise _Bad("step", f"step() returned a tuple of length {len(s) if isinstance(s, tuple) else '-'}; "
+                                   "Gymnasium envs return (obs, reward, terminated, truncated, info). Split the old "
+                                   "`done` into `terminated` (a true end) and `truncated` (a time limit).")
+            o, rew, term, trunc, _ = s
+            if not np.isscalar(rew) and np.asarray(rew).shape != ():
+                raise _Bad("step", f"the reward is not a scalar (shape {np.asarray(rew).shape}).")
+            if not math.isfinite(float(rew)):
+                raise _Bad("finite", f"step() returned a non-finite reward {rew} at step {len(obs_list)}.")
+            obs_list.append(o)
+            if term or trunc:
+                obs_list.append(env.reset()[0])
+        return obs_list
+
+    try:
+        a = rollout(0)
+        out.append(("reset/step API", True, "reset() -> (obs, info); step() -> 5-tuple; scalar finite rewards"))
+        for i, o in enumerate(a):
+            o = np.asarray(o)
+            if o.shape != obs_space.shape:
+                return fail("observations", f"observation {i} has shape {o.shape}, but the observation space "
+                                            f"declares {obs_space.shape}. Make them agree.")
+            if not np.can_cast(o.dtype, np.float32, casting="same_kind"):
+                return fail("observations", f"observation {i} has dtype {o.dtype}; a float Box needs floating "
+                                            "observations. Cast them in the env.")
+            if o.dtype != obs_space.dtype:
+                return fail("observations", f"observation {i} has dtype {o.dtype}, but the space declares "
+                                            f"{obs_space.dtype}. Return observations of the declared dtype.")
+            if not np.all(np.isfinite(o)):
+                return fail("finite", f"observation {i} contains NaN or inf: {o}. Fix the env's dynamics or "
+                                      "clip its outputs.")
+        out.append(("observations", True, f"{len(a)} observations of shape {obs_space.shape}, dtype "
+                                          f"{obs_space.dtype}, all finite"))
+        b = rollout(0)
+        same = len(a) == len(b) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
+        if not same:
+            return fail("seeding", "two rollouts after reset(seed=0) with the same actions differ; the env does "
+                                   "not seed its randomness from reset(seed=...) (use self.np_random after "
+                                   "super().reset(seed=seed)). Runs would not be reproducible.")
+        out.append(("seeding", True, "reset(seed=0) + the same actions reproduces the rollout exactly"))
+    except _Bad as e:
+        return fail(e.check, e.msg)
+    except Exception as e:
+        return fail("reset/step API", f"the env raised {type(e).__name__}: {e}")
+    finally:
+        env.close()
+    if supports_state(env):
+        out.append(("resume", True, "MuJoCo env: mid-episode state is checkpointed (bit-exact resume)"))
+    else:
+        out.append(("resume", True, "not a MuJoCo env: a resumed run starts a new episode (warning only)"))
+    return out
+
+
+class _Bad(Exception):
+    def __init__(self, check, msg):
+        self.check, self.msg = check, msg

@@ -134,8 +134,12 @@ def evaluate(agent: Agent, state: AgentState, env, episodes: int, seed: int, ste
 
 
 def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overrides: dict | None = None,
-          overwrite: bool = False, progress: bool = True, quiet: bool = False) -> dict:
-    """Train (or resume) one run. Returns a summary dict. Everything is checked before any compilation."""
+          overwrite: bool = False, progress: bool = True, quiet: bool = False, sync_timing: bool = False) -> dict:
+    """Train (or resume) one run. Returns a summary dict. Everything is checked before any compilation.
+
+    ``sync_timing`` waits for every update to finish before timing it (benchmarks only): the summary's
+    ``update_share`` is then the exact share of wall time spent in updates after warm-up.
+    """
     if resume:
         run_dir = Path(run_dir)
         cfg = merge_resume_config(read_run_config(run_dir), overrides or {})
@@ -212,6 +216,7 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
                    desc=cfg.env, file=sys.stderr)
     last_m = None
     t_update = 0.0
+    t_learn0, t_learn_steps0 = None, 0
     t_start = time.perf_counter()
     try:
         while h["t"] < cfg.steps:
@@ -254,7 +259,11 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
             if t >= cfg.start_steps:
                 batch = replay.sample(rng, cfg.batch_size)
                 u0 = time.perf_counter()
+                if t_learn0 is None:
+                    t_learn0, t_learn_steps0 = u0, t
                 state, last_m = agent.update(state, batch)
+                if sync_timing:
+                    jax.block_until_ready(last_m)
                 t_update += time.perf_counter() - u0
 
             if t % cfg.log_every == 0 or t == cfg.steps:
@@ -294,10 +303,14 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
             signal.signal(s, old)
         env.close()
         eval_env.close()
-    wall = time.perf_counter() - t_start
+    t_end = time.perf_counter()
+    wall = t_end - t_start
+    learn_wall = t_end - t_learn0 if t_learn0 is not None else 0.0
     summary = {"run_dir": str(run_dir), "steps": h["t"], "last_eval_return": h["last_eval"],
-               "episodes": h["episodes"], "wall_s": wall, "update_share": t_update / max(wall, 1e-9),
-               "compiles": agent.trace_count}
+               "episodes": h["episodes"], "wall_s": wall, "compiles": agent.trace_count,
+               # after warm-up (from the first update on, which includes its compilation):
+               "learning_wall_s": learn_wall, "learning_steps": h["t"] - t_learn_steps0,
+               "update_share": t_update / learn_wall if learn_wall > 0 else float("nan")}
     if not quiet:
         print(f"done: {h['t']} steps, last evaluation return {h['last_eval']:.1f}, {wall:.0f} s, run dir {run_dir}",
               file=sys.stderr)

@@ -52,3 +52,98 @@ class Truncating(_Base):
 gym.register("ImageObs-v0", entry_point=ImageObs)
 gym.register("UnboundedAction-v0", entry_point=UnboundedAction)
 gym.register("Truncating-v0", entry_point=Truncating)
+
+
+class _Good(gym.Env):
+    """A well-behaved reference env; the broken ones below each change one thing."""
+
+    observation_space = gym.spaces.Box(-10, 10, (3,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+
+    def __init__(self):
+        self.t = 0
+        self.x = np.zeros(3, np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        self.x = self.np_random.uniform(-1, 1, 3).astype(np.float32)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.t += 1
+        self.x = np.clip(self.x + 0.1 * np.r_[action, 0.0].astype(np.float32), -10, 10).astype(np.float32)
+        return self.x.copy(), float(-np.sum(self.x ** 2)), False, self.t >= 50, {}
+
+
+class Good(_Good):
+    pass
+
+
+class ResetNoInfo(_Good):
+    def reset(self, *, seed=None, options=None):
+        return super().reset(seed=seed)[0]
+
+
+class OldStepApi(_Good):
+    def step(self, action):
+        o, r, term, trunc, info = super().step(action)
+        return o, r, term or trunc, info
+
+
+class Unseeded(_Good):
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=None)
+        self.x = np.random.uniform(-1, 1, 3).astype(np.float32)
+        return self.x.copy(), {}
+
+
+class WrongShape(_Good):
+    def step(self, action):
+        o, r, term, trunc, info = super().step(action)
+        return np.r_[o, 0.0].astype(np.float32), r, term, trunc, info
+
+
+class WrongDtype(_Good):
+    def reset(self, *, seed=None, options=None):
+        o, info = super().reset(seed=seed)
+        return o.astype(np.int64), info
+
+
+class NaNObs(_Good):
+    def step(self, action):
+        o, r, term, trunc, info = super().step(action)
+        if self.t == 3:
+            o = o.copy()
+            o[1] = np.nan
+        return o, r, term, trunc, info
+
+
+class NaNReward(_Good):
+    """A NaN reward at the 130th step of this instance (the third episode)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def step(self, action):
+        o, r, term, trunc, info = super().step(action)
+        self.calls += 1
+        return o, (float("nan") if self.calls == 130 else r), term, trunc, info
+
+
+class HugeReward(_Good):
+    """Finite but enormous rewards from the 130th step on: the critic loss overflows to inf."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def step(self, action):
+        o, r, term, trunc, info = super().step(action)
+        self.calls += 1
+        return o, (3e38 if self.calls >= 130 else r), term, trunc, info
+
+
+for _cls in (Good, ResetNoInfo, OldStepApi, Unseeded, WrongShape, WrongDtype, NaNObs, NaNReward, HugeReward):
+    gym.register(f"{_cls.__name__}-v0", entry_point=_cls, max_episode_steps=None)

@@ -1,0 +1,88 @@
+"""Whole-training speed and memory at a preset (issue 4).
+
+    python benchmarks/train_speed.py --env HalfCheetah-v5 --preset paper --updates 60
+    python benchmarks/train_speed.py --memory --env Humanoid-v5 --buffer 1000000
+
+Speed: trains ``--warmup`` random steps then ``--updates`` learning steps (no evaluation) with every
+update synchronised, and prints environment steps per second after warm-up and the share of that
+wall time spent outside the update (the host loop: acting, MuJoCo, replay, logging).
+Memory: allocates and fills a replay buffer of ``--buffer`` transitions, runs updates on batches drawn
+from it, and prints the predicted buffer size and the peak resident memory of the process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from maxentdp import envs
+from maxentdp.agent import Agent
+from maxentdp.config import make_config
+from maxentdp.replay import ReplayBuffer, predicted_nbytes
+from maxentdp.train import train
+
+
+def speed(a) -> dict:
+    cfg = make_config(a.preset, env=a.env, steps=a.warmup + a.updates, start_steps=a.warmup, eval_episodes=0,
+                      log_every=max(1, a.updates // 4), checkpoint_every=a.warmup + a.updates)
+    with tempfile.TemporaryDirectory() as d:
+        s = train(cfg, Path(d) / "run", progress=False, quiet=True, sync_timing=True)
+    # the first update compiles; count steady state from the learning phase as a whole
+    sps = s["learning_steps"] / s["learning_wall_s"]
+    return {"env": a.env, "preset": a.preset, "platform": jax.devices()[0].platform, "warmup": a.warmup,
+            "learning_steps": s["learning_steps"], "learning_wall_s": round(s["learning_wall_s"], 2),
+            "steps_per_s": round(sps, 3), "host_overhead_share": round(1 - s["update_share"], 4),
+            "compiles": s["compiles"]}
+
+
+def memory(a) -> dict:
+    cfg = make_config(a.preset, env=a.env).resolved()
+    env = envs.make_env(a.env)
+    od, ad = envs.env_dims(env)
+    pred = predicted_nbytes(a.buffer, od, ad)
+    rb = ReplayBuffer(a.buffer, od, ad)
+    rng = np.random.default_rng(0)
+    chunk = 100_000
+    for i in range(0, a.buffer, chunk):  # touch every page, as a full buffer would
+        n = min(chunk, a.buffer - i)
+        for k, v in rb.data.items():
+            v[i:i + n] = rng.standard_normal(v[i:i + n].shape, dtype=np.float32) if k != "terminated" else 0.0
+    rb.size = a.buffer
+    agent = Agent(cfg, od, ad)
+    st = agent.init(jax.random.PRNGKey(0))
+    rss = []
+    t = time.time()
+    for i in range(a.updates):
+        st, m = agent.update(st, rb.sample(rng, cfg.batch_size))
+        jax.block_until_ready(m)
+        rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    return {"env": a.env, "preset": a.preset, "buffer": a.buffer, "predicted_buffer_gib": round(pred / 2**30, 3),
+            "peak_rss_gib": round(rss[-1] / 2**30, 3), "rss_after_first_update_gib": round(rss[0] / 2**30, 3),
+            "rss_growth_after_first_update_mib": round((rss[-1] - rss[0]) / 2**20, 1), "updates": a.updates,
+            "seconds": round(time.time() - t, 1), "compiles": agent.trace_count}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="HalfCheetah-v5")
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--warmup", type=int, default=1000)
+    p.add_argument("--updates", type=int, default=60)
+    p.add_argument("--memory", action="store_true")
+    p.add_argument("--buffer", type=int, default=1_000_000)
+    a = p.parse_args()
+    r = memory(a) if a.memory else speed(a)
+    for k, v in r.items():
+        print(f"{k:34s} {v}")
+    print(json.dumps(r))
+
+
+if __name__ == "__main__":
+    main()
