@@ -34,10 +34,9 @@ def speed(a) -> dict:
                       log_every=max(1, a.updates // 4), checkpoint_every=a.warmup + a.updates)
     with tempfile.TemporaryDirectory() as d:
         s = train(cfg, Path(d) / "run", progress=False, quiet=True, sync_timing=True)
-    # the first update compiles; count steady state from the learning phase as a whole
     sps = s["learning_steps"] / s["learning_wall_s"]
     return {"env": a.env, "preset": a.preset, "platform": jax.devices()[0].platform, "warmup": a.warmup,
-            "learning_steps": s["learning_steps"], "learning_wall_s": round(s["learning_wall_s"], 2),
+            "first_update_s": round(s["first_update_s"], 2), "learning_steps": s["learning_steps"], "learning_wall_s": round(s["learning_wall_s"], 2),
             "steps_per_s": round(sps, 3), "host_overhead_share": round(1 - s["update_share"], 4),
             "compiles": s["compiles"]}
 

@@ -216,7 +216,7 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
                    desc=cfg.env, file=sys.stderr)
     last_m = None
     t_update = 0.0
-    t_learn0, t_learn_steps0 = None, 0
+    t_learn0, t_learn_steps0, first_update_s = None, 0, float("nan")
     t_start = time.perf_counter()
     try:
         while h["t"] < cfg.steps:
@@ -259,12 +259,14 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
             if t >= cfg.start_steps:
                 batch = replay.sample(rng, cfg.batch_size)
                 u0 = time.perf_counter()
-                if t_learn0 is None:
-                    t_learn0, t_learn_steps0 = u0, t
                 state, last_m = agent.update(state, batch)
-                if sync_timing:
+                if sync_timing or t_learn0 is None:
                     jax.block_until_ready(last_m)
-                t_update += time.perf_counter() - u0
+                u1 = time.perf_counter()
+                if t_learn0 is None:  # steady state is timed from the end of the first (compiling) update
+                    t_learn0, t_learn_steps0, first_update_s = u1, t, u1 - u0
+                else:
+                    t_update += u1 - u0
 
             if t % cfg.log_every == 0 or t == cfg.steps:
                 row = {"train/episode_return": h["last_ep_return"], "train/episode_length": h["last_ep_length"],
@@ -308,8 +310,9 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
     learn_wall = t_end - t_learn0 if t_learn0 is not None else 0.0
     summary = {"run_dir": str(run_dir), "steps": h["t"], "last_eval_return": h["last_eval"],
                "episodes": h["episodes"], "wall_s": wall, "compiles": agent.trace_count,
-               # after warm-up (from the first update on, which includes its compilation):
-               "learning_wall_s": learn_wall, "learning_steps": h["t"] - t_learn_steps0,
+               # steady state after warm-up: from the end of the first (compiling) update on
+               "first_update_s": first_update_s, "learning_wall_s": learn_wall,
+               "learning_steps": h["t"] - t_learn_steps0,
                "update_share": t_update / learn_wall if learn_wall > 0 else float("nan")}
     if not quiet:
         print(f"done: {h['t']} steps, last evaluation return {h['last_eval']:.1f}, {wall:.0f} s, run dir {run_dir}",
