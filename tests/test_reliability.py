@@ -39,17 +39,20 @@ def final_bytes(rd):
     return (ckpt.list_checkpoints(rd / "checkpoints")[-1] / "agent.msgpack").read_bytes()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_killed_or_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, sig):
+@pytest.mark.parametrize("sig,extra", [(signal.SIGKILL, ()), (signal.SIGTERM, ()), (signal.SIGINT, ()),
+                                       (signal.SIGKILL, ("--rnd", "--auto-alpha", "--critics", "3",
+                                                         "--ucb-coef", "0.2"))],
+                         ids=["kill", "term", "int", "kill-rnd-autoalpha-ucb"])
+def test_killed_or_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, sig, extra):
     ref = tmp_path / "ref"
-    p = start(ref, 400)
+    p = start(ref, 400, *extra)
     assert p.wait(timeout=300) == 0, p.stderr.read()
     rd = tmp_path / "run"
-    p = start(rd, 400)
-    wait_for_step(rd, 250, p)
+    p = start(rd, 400, *extra)
+    wait_for_step(rd, 250 if sig != signal.SIGKILL else 230 + int(time.time() * 1000) % 40, p)
     p.send_signal(sig)
     rc = p.wait(timeout=60)
-    if sig == signal.SIGTERM:
+    if sig != signal.SIGKILL:
         assert rc == 130, p.stderr.read()
         assert "a checkpoint was written" in p.stderr.read()
         assert ckpt.list_checkpoints(rd / "checkpoints")[-1].name != "step_000000200"

@@ -156,13 +156,6 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
               f"replay {cfg.buffer_size} transitions = {nbytes / 2**20:.1f} MiB | device {jax.devices()[0].platform} "
               f"| run dir {run_dir}", file=sys.stderr)
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    # "config" keeps defaults that depend on other fields unresolved (buffer_size follows --steps when a
-    # run is extended); "resolved" is what this run uses.
-    info = {"config": given.to_dict(), "resolved": cfg.to_dict(), "package_version": __version__, **git_commit(),
-            "obs_dim": obs_dim, "act_dim": act_dim, "jax_version": jax.__version__}
-    (run_dir / RUN_MARKER).write_text(json.dumps(info, indent=1))
-
     agent = Agent(cfg, obs_dim, act_dim)
     state = agent.init(jax.random.PRNGKey(cfg.seed))
     replay = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim)
@@ -186,6 +179,14 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
         if not quiet:
             print(f"resumed from step {resume_step}", file=sys.stderr)
     obs = np.asarray(obs, np.float32)
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    # Written only now, once a resumed checkpoint has loaded. "config" keeps the defaults that depend on
+    # other fields unresolved (buffer_size follows --steps when a run is extended); "resolved" is what
+    # this run uses.
+    info = {"config": given.to_dict(), "resolved": cfg.to_dict(), "package_version": __version__, **git_commit(),
+            "obs_dim": obs_dim, "act_dim": act_dim, "jax_version": jax.__version__}
+    (run_dir / RUN_MARKER).write_text(json.dumps(info, indent=1))
 
     columns = agent.metric_names() + ["train/episode_return", "train/episode_length", "train/episodes"]
     if cfg.ucb_coef > 0:

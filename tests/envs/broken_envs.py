@@ -119,30 +119,36 @@ class NaNObs(_Good):
         return o, r, term, trunc, info
 
 
-class NaNReward(_Good):
-    """A NaN reward at the 130th step of this instance (the third episode)."""
+class _RewardFault(_Good):
+    """Replaces the reward from the ``FROM``-th step of this instance on (the third episode)."""
+
+    FROM = 130
 
     def __init__(self):
         super().__init__()
         self.calls = 0
 
+    def fault(self, r):
+        raise NotImplementedError
+
     def step(self, action):
         o, r, term, trunc, info = super().step(action)
         self.calls += 1
-        return o, (float("nan") if self.calls == 130 else r), term, trunc, info
+        return o, (self.fault(r) if self.calls >= self.FROM else r), term, trunc, info
 
 
-class HugeReward(_Good):
+class NaNReward(_RewardFault):
+    """A NaN reward at the 130th step."""
+
+    def fault(self, r):
+        return float("nan") if self.calls == self.FROM else r
+
+
+class HugeReward(_RewardFault):
     """Finite but enormous rewards from the 130th step on: the critic loss overflows to inf."""
 
-    def __init__(self):
-        super().__init__()
-        self.calls = 0
-
-    def step(self, action):
-        o, r, term, trunc, info = super().step(action)
-        self.calls += 1
-        return o, (3e38 if self.calls >= 130 else r), term, trunc, info
+    def fault(self, r):
+        return 3e38
 
 
 for _cls in (Good, ResetNoInfo, OldStepApi, Unseeded, WrongShape, WrongDtype, NaNObs, NaNReward, HugeReward):
