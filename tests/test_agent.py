@@ -252,3 +252,26 @@ def test_qne_fast_path_equals_reference(K):
     q = nets.critic_apply(st.critic_target, obs[:, None, :], a0).min(axis=0)
     ref, _ = dfn.qne_target(q, eps_k, 0.05)
     np.testing.assert_allclose(fast, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_sac_policy_density_and_update():
+    from maxentdp.agent import make_agent
+    from maxentdp.sac import SACAgent
+    ag = make_agent(tiny(algo="sac"), OBS, ACT)
+    assert isinstance(ag, SACAgent) and ag.cfg.auto_alpha      # SAC always tunes its temperature
+    st = ag.init(jax.random.PRNGKey(0))
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(64, OBS)), jnp.float32)
+    a, logp = ag.rsample(st.actor, obs, jax.random.PRNGKey(1))
+    assert float(jnp.max(jnp.abs(a))) < 1.0
+    # the change-of-variables density of the sample equals the density evaluated at the action
+    np.testing.assert_allclose(ag.log_prob(st.actor, obs, a, None), logp, rtol=1e-3, atol=1e-3)
+    # and integrates to one: a 1-d check on a grid for one state
+    ag1 = make_agent(tiny(algo="sac"), OBS, 1)
+    st1 = ag1.init(jax.random.PRNGKey(2))
+    grid = jnp.linspace(-0.9999, 0.9999, 20001)[:, None]
+    dens = jnp.exp(ag1.log_prob(st1.actor, jnp.broadcast_to(obs[0], (20001, OBS)), grid, None))
+    assert abs(float(jnp.trapezoid(dens, grid[:, 0])) - 1.0) < 0.01
+    for i in range(3):
+        st, m = ag.update(st, batch(i))
+    assert ag.trace_count == 1 and bool(m["ok"])
+    assert set(ag.metric_names()) == set(m) - {"ok"}

@@ -15,3 +15,12 @@ def test_fast_preset_learns_pendulum(tmp_path):
     cfg = make_config("fast", env="Pendulum-v1", steps=5000, seed=0)
     s = train(cfg, tmp_path / "run", progress=False, quiet=True)
     assert s["last_eval_return"] > THRESHOLD, s
+
+
+# SAC baseline, fast preset, InvertedPendulum-v5: seeds 0, 1, 2 measured on 2026-12-14 reached
+# SAC_CALIBRATION.
+@pytest.mark.slow
+def test_sac_baseline_learns_inverted_pendulum(tmp_path):
+    cfg = make_config("fast", env="InvertedPendulum-v5", algo="sac", steps=20000, eval_every=5000, seed=0)
+    s = train(cfg, tmp_path / "run", progress=False, quiet=True)
+    assert s["last_eval_return"] >= 900, s

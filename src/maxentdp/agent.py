@@ -118,7 +118,7 @@ class Agent:
     def _init(self, key) -> AgentState:
         c = self.cfg
         ka, kc, kr, kt, key = jax.random.split(key, 5)
-        actor = nets.noise_init(ka, self.obs_dim, self.act_dim, c.actor_hidden, c.time_hidden, c.fourier_features)
+        actor = self.init_actor(ka)
         critic = nets.critic_init(kc, c.critics, self.obs_dim, self.act_dim, c.critic_hidden)
         log_alpha = jnp.asarray(math.log(c.temperature), jnp.float32)
         rnd = None
@@ -132,7 +132,32 @@ class Agent:
                           step=jnp.zeros((), jnp.int32))
 
     # ----------------------------------------------------------------------------------------
-    # Policy pieces (factored fast path; equal to the reference networks, see tests)
+    # Policy pieces (factored fast path; equal to the reference networks, see tests). A different
+    # policy class (``maxentdp.sac``) overrides init_actor, sample, next_action_logp, actor_step.
+    def init_actor(self, key):
+        c = self.cfg
+        return nets.noise_init(key, self.obs_dim, self.act_dim, c.actor_hidden, c.time_hidden, c.fourier_features)
+
+    def next_action_logp(self, actor, nobs, k_next, k_lp, need_lp: bool):
+        """a' ~ pi(.|s') by the sampler and, when needed, log pi(a'|s') by seed Eq. 7."""
+        a_next = self.sample(actor, nobs, k_next)
+        logp = self.log_prob(actor, nobs, a_next, k_lp) if need_lp else jnp.zeros(nobs.shape[:-1])
+        return a_next, logp
+
+    def actor_step(self, st, obs, act, alpha, k_noise, k_cand, k_sub):
+        """Q-weighted noise estimation with the target critics (SPEC §3): (actor, opt, loss, w_max)."""
+        a_t, ab, _ = dfn.noise_actions(k_noise, act)
+        eps_star, am = self._actor_target(st.critic_target, obs, a_t, ab, alpha, k_cand, k_sub)
+        logsnr = dfn.logsnr_from_alpha_bar(ab[..., 0])
+
+        def actor_loss(p):
+            pred = nets.noise_apply_factored(p, obs, a_t, logsnr)
+            return jnp.mean((pred - eps_star) ** 2)
+
+        aloss, agrad = jax.value_and_grad(actor_loss)(st.actor)
+        aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor)
+        return optax.apply_updates(st.actor, aupd), actor_opt, aloss, am["w_max"]
+
     def sample(self, actor, obs, key):
         """a ~ pi(.|s) by DDPM with x0 clipping. obs (B, S) -> (B, d)."""
         T, d = self.cfg.diffusion_steps, self.act_dim
@@ -206,9 +231,7 @@ class Agent:
             m.update(rm)
 
         # --- critic target: y = r + gamma mask (min_j Qbar_j(s', a') - alpha log pi(a'|s')) -----
-        a_next = self.sample(st.actor, nobs, k_next)
-        need_lp = c.entropy_backup or c.auto_alpha
-        logp = self.log_prob(st.actor, nobs, a_next, k_lp) if need_lp else jnp.zeros_like(rew)
+        a_next, logp = self.next_action_logp(st.actor, nobs, k_next, k_lp, c.entropy_backup or c.auto_alpha)
         q_next = self.q_reduce(nets.critic_apply_factored(st.critic_target, nobs, a_next), k_sub)
         y = jax.lax.stop_gradient(soft_target(rew, batch["terminated"], q_next, logp, alpha, c.gamma,
                                               c.entropy_backup))
@@ -221,18 +244,8 @@ class Agent:
         cupd, critic_opt = self.critic_tx.update(cgrad, st.critic_opt, st.critic)
         critic = optax.apply_updates(st.critic, cupd)
 
-        # --- actor: Q-weighted noise estimation with the target critics ---------------------------
-        a_t, ab, _ = dfn.noise_actions(k_noise, act)
-        eps_star, am = self._actor_target(st.critic_target, obs, a_t, ab, alpha, k_cand, k_sub2)
-        logsnr = dfn.logsnr_from_alpha_bar(ab[..., 0])
-
-        def actor_loss(p):
-            pred = nets.noise_apply_factored(p, obs, a_t, logsnr)
-            return jnp.mean((pred - eps_star) ** 2)
-
-        aloss, agrad = jax.value_and_grad(actor_loss)(st.actor)
-        aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor)
-        actor = optax.apply_updates(st.actor, aupd)
+        # --- actor ----------------------------------------------------------------------------------
+        actor, actor_opt, aloss, w_max = self.actor_step(st, obs, act, alpha, k_noise, k_cand, k_sub2)
 
         # --- temperature (seed Eq. 8): descend -alpha (log pi + H_target), reusing log pi(a'|s') -----
         log_alpha, alpha_opt = st.log_alpha, st.alpha_opt
@@ -251,7 +264,7 @@ class Agent:
             "train/target_mean": y.mean(),
             "train/logp_next": logp.mean(),
             "train/entropy": -logp.mean(),
-            "train/qne_weight_max": am["w_max"],
+            "train/qne_weight_max": w_max,
             "temperature/alpha": alpha,
             "temperature/alpha_ratio": alpha / self.alpha_ref,
         })
@@ -325,6 +338,9 @@ class Agent:
         return st, self.sample(st.actor, obs[None], k)[0], {}
 
     def _act_eval(self, st: AgentState, obs, key):
+        return self.best_of_candidates(st, obs, key)
+
+    def best_of_candidates(self, st: AgentState, obs, key):
         """Evaluation action (SPEC §5): best of ``eval_candidates`` samples by min target Q."""
         C = self.cfg.eval_candidates
         if C == 1:
@@ -333,3 +349,11 @@ class Agent:
         a = self.sample(st.actor, o, key)
         q = nets.critic_apply_factored(st.critic_target, o, a).min(axis=0)
         return a[jnp.argmax(q)]
+
+
+def make_agent(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
+    """The agent class of ``cfg.algo``."""
+    if cfg.algo == "sac":
+        from .sac import SACAgent
+        return SACAgent(cfg, obs_dim, act_dim)
+    return Agent(cfg, obs_dim, act_dim)

@@ -49,8 +49,9 @@ class Config:
     seed: int = _f(0, "Random seed; fixes networks, replay sampling, exploration and environment resets.")
     steps: int = _f(1_000_000, "Total environment steps of the run (the paper uses 1e6).")
     start_steps: int = _f(10_000, "Uniformly random warm-up steps before learning starts.")
-    algo: str = _f("maxentdp", "Algorithm: 'maxentdp' (diffusion policy). Other algorithms are not implemented yet.", True,
-                   choices=("maxentdp",))
+    algo: str = _f("maxentdp", "Algorithm: 'maxentdp' (diffusion policy) or 'sac' (tanh-Gaussian SAC baseline with "
+                               "automatic temperature, the same critics, replay, RND and UCB).", True,
+                   choices=("maxentdp", "sac"))
     # --- optimisation ---------------------------------------------------------------------------
     batch_size: int = _f(256, "Replay minibatch size of every update.")
     buffer_size: Optional[int] = _f(None, "Replay capacity in transitions (default: --steps, as in the paper).")
@@ -120,7 +121,8 @@ class Config:
     def resolved(self) -> "Config":
         """Fill the defaults that depend on other fields (temperature, buffer size)."""
         return dataclasses.replace(self, temperature=self.resolved_temperature,
-                                   buffer_size=self.resolved_buffer_size)
+                                   buffer_size=self.resolved_buffer_size,
+                                   auto_alpha=self.auto_alpha or self.algo == "sac")
 
     def to_dict(self) -> dict:
         return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)

@@ -21,7 +21,7 @@ import numpy as np
 from . import __version__
 from . import checkpoint as ckpt
 from . import envs
-from .agent import Agent, AgentState
+from .agent import Agent, AgentState, make_agent
 from .config import RESUME_SAFE, Config, structural_fields, validate
 from .errors import NonFiniteError, RunDirError
 from .logger import EVAL_COLUMNS, MetricsLogger
@@ -156,7 +156,7 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
               f"replay {cfg.buffer_size} transitions = {nbytes / 2**20:.1f} MiB | device {jax.devices()[0].platform} "
               f"| run dir {run_dir}", file=sys.stderr)
 
-    agent = Agent(cfg, obs_dim, act_dim)
+    agent = make_agent(cfg, obs_dim, act_dim)
     state = agent.init(jax.random.PRNGKey(cfg.seed))
     replay = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim)
     rng = np.random.default_rng(cfg.seed)
@@ -335,7 +335,7 @@ def evaluate_run(run_dir: Path, episodes: int | None = None, candidates: int | N
     cfg = cfg.resolved()
     env = envs.make_env(cfg.env)
     obs_dim, act_dim = envs.env_dims(env)
-    agent = Agent(cfg, obs_dim, act_dim)
+    agent = make_agent(cfg, obs_dim, act_dim)
     target = agent.init(jax.random.PRNGKey(cfg.seed))
     meta, state, _ = ckpt.load_latest(Path(run_dir) / "checkpoints", target, with_host=False)
     n = cfg.eval_episodes if episodes is None else episodes
