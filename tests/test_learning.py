@@ -17,8 +17,8 @@ def test_fast_preset_learns_pendulum(tmp_path):
     assert s["last_eval_return"] > THRESHOLD, s
 
 
-# SAC baseline, fast preset, InvertedPendulum-v5: seeds 0, 1, 2 measured on 2026-12-14 reached
-# SAC_CALIBRATION.
+# SAC baseline, fast preset, InvertedPendulum-v5: seeds 0, 1, 2 measured on 2026-12-14 scored 69, 59, 61
+# at 4-5k steps and 1000, 1000, 1000 at 20k steps (seed 2 was still at 395 at 15k).
 @pytest.mark.slow
 def test_sac_baseline_learns_inverted_pendulum(tmp_path):
     cfg = make_config("fast", env="InvertedPendulum-v5", algo="sac", steps=20000, eval_every=5000, seed=0)
