@@ -142,19 +142,23 @@ def test_nonfinite_report_names_the_ensemble_member():
     assert "train/actor_loss" in rep and "critic" in rep and "member(s) [2]" in rep
 
 
-def test_unwritable_checkpoint_stops_with_a_clear_error(tmp_path, monkeypatch):
+@pytest.mark.parametrize("err,text", [(errno.ENOSPC, "No space left on device"),
+                                      (errno.EROFS, "Read-only file system"),
+                                      (errno.EACCES, "Permission denied")])
+def test_unwritable_checkpoint_stops_with_a_clear_error(tmp_path, monkeypatch, err, text):
+    # (the suite may run as root, which ignores permission bits, so the OS error is injected)
     rd = tmp_path / "r"
     real = ckpt._write
     calls = {"n": 0}
 
-    def full_disk(path, data):
+    def failing(path, data):
         calls["n"] += 1
-        if calls["n"] > 3:   # the first checkpoint (3 files) succeeds, then the disk is "full"
-            raise OSError(errno.ENOSPC, "No space left on device")
+        if calls["n"] > 3:   # the first checkpoint (3 files) succeeds, then writing fails
+            raise OSError(err, text)
         real(path, data)
 
-    monkeypatch.setattr(ckpt, "_write", full_disk)
-    with pytest.raises(CheckpointError, match="No space left on device"):
+    monkeypatch.setattr(ckpt, "_write", failing)
+    with pytest.raises(CheckpointError, match=text):
         train(cfg("Good-v0"), rd, progress=False, quiet=True)
     assert [p.name for p in ckpt.list_checkpoints(rd / "checkpoints")] == ["step_000000050"]
     assert not [p for p in (rd / "checkpoints").iterdir() if p.name.startswith(".tmp")]
@@ -222,3 +226,23 @@ def test_check_env_gives_each_broken_env_its_message(env, rc, msg):
     assert r.returncode == rc, r.stdout + r.stderr
     assert msg in r.stdout, r.stdout
     assert "Traceback" not in r.stdout + r.stderr
+
+
+def test_tensorboard_continues_from_the_checkpoint_step(tmp_path):
+    import struct
+
+    from tensorboardX.proto import event_pb2
+    rd = tmp_path / "r"
+    train(cfg("InvertedPendulum-v5", steps=200), rd, progress=False, quiet=True)
+    train(cfg("InvertedPendulum-v5"), rd, resume=True, overrides={"steps": 300}, progress=False, quiet=True)
+    purges = []
+    for f in (rd / "tb").glob("events.out.tfevents.*"):
+        data, i = f.read_bytes(), 0
+        while i + 12 <= len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            ev = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            if ev.HasField("session_log") and ev.session_log.status == ev.session_log.START:
+                purges.append(ev.step)
+            i += 12 + n + 4
+    # TensorBoard discards events at or after this step from the earlier files: steps continue at 201
+    assert purges == [201]
