@@ -139,3 +139,15 @@ def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
     train(cfg(), rd, resume=True, overrides={"steps": 300}, progress=False, quiet=True)
     rows = list(csv.DictReader(open(rd / "metrics.csv")))
     assert int(rows[-1]["step"]) == 300 and ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000300"
+
+
+def test_resume_with_fewer_steps_than_done_is_refused(tmp_path):
+    from maxentdp.errors import ConfigError
+    train(cfg(steps=200), tmp_path / "r", progress=False, quiet=True)
+    before = (tmp_path / "r/metrics.csv").read_text()
+    with pytest.raises(ConfigError, match="below the step 200"):
+        train(cfg(), tmp_path / "r", resume=True, overrides={"steps": 150}, progress=False, quiet=True)
+    assert (tmp_path / "r/metrics.csv").read_text() == before
+    # resuming a finished run without --steps is a no-op, and changes nothing
+    s = train(cfg(), tmp_path / "r", resume=True, overrides={}, progress=False, quiet=True)
+    assert s["steps"] == 200 and (tmp_path / "r/metrics.csv").read_text() == before

@@ -23,7 +23,7 @@ from . import checkpoint as ckpt
 from . import envs
 from .agent import Agent, AgentState, make_agent
 from .config import RESUME_SAFE, Config, structural_fields, validate
-from .errors import NonFiniteError, RunDirError
+from .errors import ConfigError, NonFiniteError, RunDirError
 from .logger import EVAL_COLUMNS, MetricsLogger
 from .replay import ReplayBuffer, predicted_nbytes
 
@@ -69,6 +69,10 @@ def read_run_config(run_dir: Path) -> Config:
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise RunDirError(f"{run_dir} is not a maxentdp run directory ({path.name} is missing or unreadable: "
                           f"{type(e).__name__}). Point --resume at a directory written by `maxentdp train`.") from None
+
+
+def saved_steps(run_dir: Path) -> int:
+    return read_run_config(run_dir).steps
 
 
 def merge_resume_config(saved: Config, overrides: dict) -> Config:
@@ -167,6 +171,10 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
     resume_step = None
     if resume:
         meta, state, arrays = ckpt.load_latest(run_dir / "checkpoints", state)
+        if cfg.steps < meta["host"]["t"]:
+            raise ConfigError(f"--steps={cfg.steps} is below the step {meta['host']['t']} the run already reached. "
+                              f"Pass a larger --steps to extend it (or leave --steps out to keep "
+                              f"{saved_steps(run_dir)}).")
         h.update(meta["host"])
         rng.bit_generator.state = meta["rng"]
         replay.load_state_arrays(arrays)
@@ -177,7 +185,8 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
             h["ep_return"], h["ep_length"] = 0.0, 0
         resume_step = h["t"]
         if not quiet:
-            print(f"resumed from step {resume_step}", file=sys.stderr)
+            print(f"resumed from step {resume_step}" + (" (already complete: nothing to do; pass a larger --steps "
+                  "to extend it)" if cfg.steps == resume_step else ""), file=sys.stderr)
     obs = np.asarray(obs, np.float32)
 
     run_dir.mkdir(parents=True, exist_ok=True)
