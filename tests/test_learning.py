@@ -1,4 +1,7 @@
-"""One short learning test of the ``fast`` preset (threshold calibrated in benchmarks/RESULTS.md)."""
+"""Short learning tests with the ``fast`` settings (thresholds calibrated in benchmarks/RESULTS.md).
+
+They pin ``updates_per_step=1`` (the calibration runs used it; the preset now uses 2, measured to
+solve InvertedPendulum within 10k steps, which would make these tests twice as slow)."""
 
 import pytest
 
@@ -12,7 +15,7 @@ THRESHOLD = -500.0
 
 @pytest.mark.slow
 def test_fast_preset_learns_pendulum(tmp_path):
-    cfg = make_config("fast", env="Pendulum-v1", steps=5000, seed=0)
+    cfg = make_config("fast", env="Pendulum-v1", steps=5000, seed=0, updates_per_step=1)
     s = train(cfg, tmp_path / "run", progress=False, quiet=True)
     assert s["last_eval_return"] > THRESHOLD, s
 
@@ -21,6 +24,7 @@ def test_fast_preset_learns_pendulum(tmp_path):
 # at 4-5k steps and 1000, 1000, 1000 at 20k steps (seed 2 was still at 395 at 15k).
 @pytest.mark.slow
 def test_sac_baseline_learns_inverted_pendulum(tmp_path):
-    cfg = make_config("fast", env="InvertedPendulum-v5", algo="sac", steps=20000, eval_every=5000, seed=0)
+    cfg = make_config("fast", env="InvertedPendulum-v5", algo="sac", steps=20000, eval_every=5000, seed=0,
+                      updates_per_step=1)
     s = train(cfg, tmp_path / "run", progress=False, quiet=True)
     assert s["last_eval_return"] >= 900, s

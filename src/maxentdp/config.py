@@ -54,6 +54,7 @@ class Config:
                    choices=("maxentdp", "sac"))
     # --- optimisation ---------------------------------------------------------------------------
     batch_size: int = _f(256, "Replay minibatch size of every update.")
+    updates_per_step: int = _f(1, "Gradient updates per environment step after warm-up (update-to-data ratio; the paper uses 1).")
     buffer_size: Optional[int] = _f(None, "Replay capacity in transitions (default: --steps, as in the paper).")
     gamma: float = _f(0.99, "Discount factor.")
     tau: float = _f(0.005, "Polyak averaging rate of the target critics.")
@@ -143,6 +144,7 @@ class Config:
 PRESETS = {
     "paper": {},
     "fast": dict(
+        updates_per_step=2,
         start_steps=1_000,
         batch_size=128,
         qne_candidates=32,
@@ -177,7 +179,7 @@ def validate(cfg: Config) -> None:
     def bad(name, why, fix):
         raise ConfigError(f"Invalid --{name.replace('_', '-')}={getattr(cfg, name)!r}: {why}. {fix}")
 
-    positive_ints = ["steps", "batch_size", "diffusion_steps", "qne_candidates", "logprob_samples",
+    positive_ints = ["steps", "batch_size", "updates_per_step", "diffusion_steps", "qne_candidates", "logprob_samples",
                      "logprob_steps", "critics", "eval_every", "log_every", "checkpoint_every",
                      "keep_checkpoints", "eval_candidates", "ucb_candidates", "rnd_embed",
                      "fourier_features", "actor_lr_decay_steps", "critic_subset"]

@@ -266,7 +266,7 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
                 obs = np.asarray(env.reset()[0], np.float32)
             h["t"] = t = t + 1
 
-            if t >= cfg.start_steps:
+            for _ in range(cfg.updates_per_step if t >= cfg.start_steps else 0):
                 batch = replay.sample(rng, cfg.batch_size)
                 u0 = time.perf_counter()
                 state, last_m = agent.update(state, batch)
