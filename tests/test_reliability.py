@@ -229,20 +229,11 @@ def test_check_env_gives_each_broken_env_its_message(env, rc, msg):
 
 
 def test_tensorboard_continues_from_the_checkpoint_step(tmp_path):
-    import struct
-
-    from tensorboardX.proto import event_pb2
+    from conftest import tb_events
     rd = tmp_path / "r"
     train(cfg("InvertedPendulum-v5", steps=200), rd, progress=False, quiet=True)
     train(cfg("InvertedPendulum-v5"), rd, resume=True, overrides={"steps": 300}, progress=False, quiet=True)
-    purges = []
-    for f in (rd / "tb").glob("events.out.tfevents.*"):
-        data, i = f.read_bytes(), 0
-        while i + 12 <= len(data):
-            (n,) = struct.unpack("<Q", data[i:i + 8])
-            ev = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
-            if ev.HasField("session_log") and ev.session_log.status == ev.session_log.START:
-                purges.append(ev.step)
-            i += 12 + n + 4
+    purges = [ev.step for ev in tb_events(rd)
+              if ev.HasField("session_log") and ev.session_log.status == ev.session_log.START]
     # TensorBoard discards events at or after this step from the earlier files: steps continue at 201
     assert purges == [201]

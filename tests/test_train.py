@@ -13,6 +13,8 @@ from maxentdp.config import make_config
 from maxentdp.errors import RunDirError
 from maxentdp.train import train
 
+from conftest import tb_events
+
 TINY = dict(actor_hidden=(32, 32), time_hidden=(16, 16), fourier_features=8, critic_hidden=(32, 32),
             batch_size=16, qne_candidates=8, logprob_samples=3, logprob_steps=4, diffusion_steps=5,
             start_steps=50, eval_every=100, eval_episodes=2, eval_candidates=3, log_every=50,
@@ -93,20 +95,7 @@ def test_resume_refuses_structural_change(tmp_path):
 
 
 def tb_tags(run_dir):
-    """Scalar tags in the TensorBoard event files (TFRecord framing, tensorboardX's protobufs)."""
-    import struct
-
-    from tensorboardX.proto import event_pb2
-    tags = set()
-    for f in (run_dir / "tb").glob("events.out.tfevents.*"):
-        data = f.read_bytes()
-        i = 0
-        while i + 12 <= len(data):
-            (n,) = struct.unpack("<Q", data[i:i + 8])
-            ev = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
-            tags.update(v.tag for v in ev.summary.value)
-            i += 12 + n + 4
-    return tags
+    return {v.tag for ev in tb_events(run_dir) for v in ev.summary.value}
 
 
 VARIANTS = {

@@ -113,6 +113,7 @@ class Agent:
         self.act = jax.jit(self._act)
         self.act_eval = jax.jit(self._act_eval)
         self.init = jax.jit(self._init)
+        self.all_finite = jax.jit(self._all_finite)  # (state) -> bool: every float leaf finite
 
     # ----------------------------------------------------------------------------------------
     def _init(self, key) -> AgentState:
@@ -280,9 +281,6 @@ class Agent:
         leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
         return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
-    def all_finite(self, st: AgentState):
-        return jax.jit(self._all_finite)(st)
-
     def metric_names(self) -> list[str]:
         """Names of the metrics ``update`` returns (documented in docs/metrics.md)."""
         c = self.cfg
@@ -338,9 +336,6 @@ class Agent:
         return st, self.sample(st.actor, obs[None], k)[0], {}
 
     def _act_eval(self, st: AgentState, obs, key):
-        return self.best_of_candidates(st, obs, key)
-
-    def best_of_candidates(self, st: AgentState, obs, key):
         """Evaluation action (SPEC §5): best of ``eval_candidates`` samples by min target Q."""
         C = self.cfg.eval_candidates
         if C == 1:
