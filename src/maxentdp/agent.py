@@ -112,6 +112,9 @@ class Agent:
         self.update = jax.jit(self._update, donate_argnums=0)
         self.act = jax.jit(self._act)
         self.act_eval = jax.jit(self._act_eval)
+        # Several seeds at once: the same pure functions mapped over a leading seed axis of the state.
+        self.update_many = jax.jit(jax.vmap(self._update), donate_argnums=0)
+        self.act_many = jax.jit(jax.vmap(self._act))
         self.init = jax.jit(self._init)
         self.all_finite = jax.jit(self._all_finite)  # (state) -> bool: every float leaf finite
 

@@ -101,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--overwrite", action="store_true",
                     help="if --run-dir exists, move it aside (renamed to <dir>.old-<timestamp>) and start afresh")
     tr.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    tr.add_argument("--seeds", type=_ints, default=None, metavar="INTS",
+                    help="train several seeds at once (e.g. 0,1,2,3,4) with one vmapped update, one environment "
+                         "per seed, into RUN_DIR/seed<k> (each an ordinary run directory); resume them together "
+                         "with --resume RUN_DIR")
     add_config_options(tr)
 
     ev = sub.add_parser("eval", help="evaluate the newest checkpoint of a run (best-of-C actions by min target Q)")
@@ -109,6 +113,22 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--candidates", type=int, default=None,
                     help="candidate actions per step (default: the run's --eval-candidates; 1 = plain sample)")
     ev.add_argument("--json", action="store_true", help="print the result as one JSON object")
+
+    rp = sub.add_parser(
+        "report", help="Table 1 and Figures 1-3 of the seed report from the runs under a directory",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=textwrap.dedent("""\
+            Collect every run directory under RUNS_DIR (any depth), group the runs by task and variant
+            and write table1.md, table1.csv, the figures (PNG and PDF) and report.md to --out.
+            Example:
+              maxentdp report runs/ --out report/"""))
+    rp.add_argument("runs_dir", help="a directory holding run directories (e.g. the --runs-dir of a sweep)")
+    rp.add_argument("--out", required=True, help="output directory for the report (created; an earlier report "
+                                                "there is replaced, anything else is refused)")
+    rp.add_argument("--final-evals", type=int, default=1,
+                    help="'final' return of a run = mean of its last K evaluations (default 1: the evaluation at "
+                         "the run's last step)")
+    rp.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples for the IQM 95%% CI")
 
     ce = sub.add_parser("check-env", help="validate an environment before a long run")
     ce.add_argument("env_id", help="a Gymnasium id (use module:Id-v0 to import the module that registers it)")
@@ -143,10 +163,16 @@ def _dispatch(args) -> int:
                 if args.run_dir is not None and args.run_dir != args.resume:
                     raise ConfigError("Give the run directory once: `maxentdp train --resume RUN_DIR` "
                                       "(without --run-dir).")
+                if args.seeds is not None:
+                    raise ConfigError("--seeds cannot be combined with --resume: a multi-seed directory resumes "
+                                      "all its seeds (`maxentdp train --resume RUN_DIR`).")
                 train(Config(), run_dir=args.resume, resume=True, overrides=given, progress=not args.no_progress)
             else:
+                if args.seeds is not None and "seed" in given:
+                    raise ConfigError("Give either --seed (one run) or --seeds (several at once), not both.")
                 cfg = make_config(getattr(args, "preset", "paper"), **given)
-                train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, progress=not args.no_progress)
+                train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, progress=not args.no_progress,
+                      seeds=args.seeds)
         except Interrupted as e:
             print(f"maxentdp: stopped by signal {e.signum} at step {e.step}; a checkpoint was written. "
                   "Continue with `maxentdp train --resume <run-dir>`.", file=sys.stderr)
@@ -165,6 +191,9 @@ def _dispatch(args) -> int:
             print(f"{r['run_dir']} step {r['step']}: return {r['return_mean']:.2f} +- {r['return_std']:.2f} over "
                   f"{r['episodes']} episodes (mean length {r['length_mean']:.0f})")
         return 0
+    if args.command == "report":
+        from .report import cli_report
+        return cli_report(args)
     if args.command == "check-env":
         from .envs import check_env
         results = check_env(args.env_id, args.steps)

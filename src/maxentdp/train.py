@@ -137,80 +137,188 @@ def evaluate(agent: Agent, state: AgentState, env, episodes: int, seed: int, ste
     return float(np.mean(returns)), float(np.std(returns)), float(np.mean(lengths))
 
 
-def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overrides: dict | None = None,
-          overwrite: bool = False, progress: bool = True, quiet: bool = False, sync_timing: bool = False) -> dict:
-    """Train (or resume) one run. Returns a summary dict. Everything is checked before any compilation.
+SEED_GROUP_MARKER = "seeds.json"
 
-    ``sync_timing`` waits for every update to finish before timing it (benchmarks only): the summary's
-    ``update_share`` is then the exact share of wall time spent in updates after warm-up.
-    """
+
+def seed_group(run_dir: Path) -> list[int] | None:
+    """The seeds of a multi-seed run directory (``--seeds``), or None for a single run."""
+    path = Path(run_dir) / SEED_GROUP_MARKER
+    if not path.is_file() or (Path(run_dir) / RUN_MARKER).exists():
+        return None
+    try:
+        return [int(s) for s in json.loads(path.read_text())["seeds"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RunDirError(f"{path} is unreadable ({type(e).__name__}); it lists the seeds of a multi-seed run. "
+                          f"Resume the seeds one by one with `maxentdp train --resume {run_dir}/seed<k>`.") from None
+
+
+def seed_dir(parent: Path, seed: int) -> Path:
+    return Path(parent) / f"seed{seed}"
+
+
+def parse_seeds(seeds) -> list[int]:
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(f"Invalid --seeds={','.join(map(str, seeds))}: give distinct non-negative integers such "
+                          "as --seeds 0,1,2,3,4.")
+    return seeds
+
+
+@dataclasses.dataclass
+class _Seat:
+    """One seed's host side: its environments, replay, host RNG, counters, logger and run directory."""
+    given: Config
+    cfg: Config
+    run_dir: Path
+    env: object
+    eval_env: object
+    replay: ReplayBuffer
+    rng: np.random.Generator
+    h: dict
+    obs: np.ndarray
+    resume_step: int | None = None
+    logger: MetricsLogger | None = None
+
+
+def _plan(cfg, run_dir, resume, overrides, overwrite, seeds) -> tuple[list[Config], list[Path], Path | None]:
+    """Configurations and run directories of the seeds to train (one unless ``--seeds``)."""
     if resume:
         run_dir = Path(run_dir)
-        cfg = merge_resume_config(read_run_config(run_dir), overrides or {})
-    validate(cfg)
-    given, cfg = cfg, cfg.resolved()
-    env = envs.make_env(cfg.env)
-    run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg.env)
-    if not resume:
-        prepare_new_run_dir(run_dir, overwrite)
-    obs_dim, act_dim = envs.env_dims(env)
-    nbytes = predicted_nbytes(cfg.buffer_size, obs_dim, act_dim)
-    if not quiet:
-        print(f"maxentdp {__version__} | {cfg.env} | preset {cfg.preset} | seed {cfg.seed} | {cfg.steps} steps | "
-              f"replay {cfg.buffer_size} transitions = {nbytes / 2**20:.1f} MiB | device {jax.devices()[0].platform} "
-              f"| run dir {run_dir}", file=sys.stderr)
+        group = seed_group(run_dir)
+        dirs = [seed_dir(run_dir, s) for s in group] if group else [run_dir]
+        cfgs = [merge_resume_config(read_run_config(d), overrides or {}) for d in dirs]
+        return cfgs, dirs, (run_dir if group else None)
+    if seeds is None:
+        return [cfg], [Path(run_dir) if run_dir is not None else default_run_dir(cfg.env)], None
+    seeds = parse_seeds(seeds)
+    parent = Path(run_dir) if run_dir is not None else default_run_dir(cfg.env)
+    return [dataclasses.replace(cfg, seed=s) for s in seeds], [seed_dir(parent, s) for s in seeds], parent
 
-    agent = make_agent(cfg, obs_dim, act_dim)
-    state = agent.init(jax.random.PRNGKey(cfg.seed))
-    replay = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim)
-    rng = np.random.default_rng(cfg.seed)
-    eval_env = envs.make_env(cfg.env)
+
+def _open_seat(given: Config, run_dir: Path) -> _Seat:
+    cfg = given.resolved()
+    env = envs.make_env(cfg.env)
+    obs_dim, act_dim = envs.env_dims(env)
     h = {"t": 0, "episodes": 0, "ep_return": 0.0, "ep_length": 0, "last_ep_return": float("nan"),
          "last_ep_length": float("nan"), "last_eval": float("nan"), "ucb_sum": 0.0, "qstd_sum": 0.0, "ucb_n": 0}
     obs, _ = env.reset(seed=cfg.seed)
-    resume_step = None
+    return _Seat(given, cfg, run_dir, env, envs.make_env(cfg.env), ReplayBuffer(cfg.buffer_size, obs_dim, act_dim),
+                 np.random.default_rng(cfg.seed), h, obs)
+
+
+def _resume_seat(seat: _Seat, state_template: AgentState, quiet: bool) -> AgentState:
+    cfg = seat.cfg
+    meta, state, arrays = ckpt.load_latest(seat.run_dir / "checkpoints", state_template)
+    if cfg.steps < meta["host"]["t"]:
+        raise ConfigError(f"--steps={cfg.steps} is below the step {meta['host']['t']} the run already reached. "
+                          f"Pass a larger --steps to extend it (or leave --steps out to keep "
+                          f"{saved_steps(seat.run_dir)}).")
+    seat.h.update(meta["host"])
+    seat.rng.bit_generator.state = meta["rng"]
+    seat.replay.load_state_arrays(arrays)
+    seat.obs = arrays["obs"]
+    if not envs.set_state(seat.env, meta["env"], arrays):
+        warnings.warn(f"{cfg.env} does not support saving its state; the resumed run starts a new episode.")
+        seat.obs, _ = seat.env.reset(seed=cfg.seed + seat.h["t"])
+        seat.h["ep_return"], seat.h["ep_length"] = 0.0, 0
+    seat.resume_step = seat.h["t"]
+    if not quiet:
+        print(f"{seat.run_dir}: resumed from step {seat.resume_step}" + (
+            " (already complete: nothing to do; pass a larger --steps to extend it)"
+            if cfg.steps == seat.resume_step else ""), file=sys.stderr)
+    return state
+
+
+def _stack(states):
+    return states[0] if len(states) == 1 else jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
+
+
+def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overrides: dict | None = None,
+          overwrite: bool = False, progress: bool = True, quiet: bool = False, sync_timing: bool = False,
+          seeds=None) -> dict:
+    """Train (or resume) one run, or with ``seeds`` several seeds at once. Returns a summary dict.
+
+    With ``seeds`` every seed gets its own environments, replay and host RNG and its own ordinary run
+    directory ``run_dir/seed<k>``; the update and the exploration action are one compiled function
+    vmapped over the seeds. Everything is checked before any compilation. ``sync_timing`` waits for
+    every update before timing it (benchmarks only): ``update_share`` is then exact.
+    """
+    cfgs, dirs, parent = _plan(cfg, run_dir, resume, overrides, overwrite, seeds)
+    for c in cfgs:
+        validate(c)
+    if len({dataclasses.replace(c, seed=0) for c in cfgs}) > 1:
+        raise RunDirError(f"The seed directories under {parent} have different configurations (resumed or "
+                          f"edited apart); resume them one by one with `maxentdp train --resume {parent}/seed<k>`.")
+    if not resume:
+        prepare_new_run_dir(parent if parent is not None else dirs[0], overwrite)
+    seats = [_open_seat(c, d) for c, d in zip(cfgs, dirs)]
+    cfg, S = seats[0].cfg, len(seats)
+    obs_dim, act_dim = envs.env_dims(seats[0].env)
+    nbytes = predicted_nbytes(cfg.buffer_size, obs_dim, act_dim)
+    if not quiet:
+        who = f"seed {cfg.seed}" if S == 1 else f"seeds {','.join(str(s.cfg.seed) for s in seats)}"
+        print(f"maxentdp {__version__} | {cfg.env} | preset {cfg.preset} | {who} | {cfg.steps} steps | "
+              f"replay {cfg.buffer_size} transitions = {S * nbytes / 2**20:.1f} MiB | device "
+              f"{jax.devices()[0].platform} | run dir {parent if parent is not None else dirs[0]}", file=sys.stderr)
+
+    agent = make_agent(cfg, obs_dim, act_dim)
+    states = [agent.init(jax.random.PRNGKey(s.cfg.seed)) for s in seats]
     if resume:
-        meta, state, arrays = ckpt.load_latest(run_dir / "checkpoints", state)
-        if cfg.steps < meta["host"]["t"]:
-            raise ConfigError(f"--steps={cfg.steps} is below the step {meta['host']['t']} the run already reached. "
-                              f"Pass a larger --steps to extend it (or leave --steps out to keep "
-                              f"{saved_steps(run_dir)}).")
-        h.update(meta["host"])
-        rng.bit_generator.state = meta["rng"]
-        replay.load_state_arrays(arrays)
-        obs = arrays["obs"]
-        if not envs.set_state(env, meta["env"], arrays):
-            warnings.warn(f"{cfg.env} does not support saving its state; the resumed run starts a new episode.")
-            obs, _ = env.reset(seed=cfg.seed + h["t"])
-            h["ep_return"], h["ep_length"] = 0.0, 0
-        resume_step = h["t"]
-        if not quiet:
-            print(f"resumed from step {resume_step}" + (" (already complete: nothing to do; pass a larger --steps "
-                  "to extend it)" if cfg.steps == resume_step else ""), file=sys.stderr)
-    obs = np.asarray(obs, np.float32)
+        states = [_resume_seat(s, st, quiet) for s, st in zip(seats, states)]
+        if len({s.h["t"] for s in seats}) > 1:
+            reached = ", ".join(f"seed {s.cfg.seed}: {s.h['t']}" for s in seats)
+            raise RunDirError(f"The seeds under {parent} stopped at different steps ({reached}), e.g. after a "
+                              "damaged checkpoint fell back to an older one. Resume them one by one with "
+                              f"`maxentdp train --resume {parent}/seed<k>`.")
+    state = _stack(states)
+    update, act = (agent.update, agent.act) if S == 1 else (agent.update_many, agent.act_many)
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    # Written only now, once a resumed checkpoint has loaded. "config" keeps the defaults that depend on
-    # other fields unresolved (buffer_size follows --steps when a run is extended); "resolved" is what
-    # this run uses.
-    info = {"config": given.to_dict(), "resolved": cfg.to_dict(), "package_version": __version__, **git_commit(),
-            "obs_dim": obs_dim, "act_dim": act_dim, "jax_version": jax.__version__}
-    (run_dir / RUN_MARKER).write_text(json.dumps(info, indent=1))
+    def seat_state(i):
+        return state if S == 1 else jax.tree_util.tree_map(lambda x: x[i], state)
 
+    if parent is not None:
+        parent.mkdir(parents=True, exist_ok=True)
+        (parent / SEED_GROUP_MARKER).write_text(json.dumps({"seeds": [s.cfg.seed for s in seats],
+                                                            "env": cfg.env}, indent=1))
     columns = agent.metric_names() + ["train/episode_return", "train/episode_length", "train/episodes"]
     if cfg.ucb_coef > 0:
         columns += ["explore/ucb_bonus", "explore/q_std"]
-    logger = MetricsLogger(run_dir, columns + EVAL_COLUMNS, resume_step)
+    for s in seats:
+        s.obs = np.asarray(s.obs, np.float32)
+        s.run_dir.mkdir(parents=True, exist_ok=True)
+        # Written only now, once a resumed checkpoint has loaded. "config" keeps the defaults that depend
+        # on other fields unresolved (buffer_size follows --steps when a run is extended); "resolved" is
+        # what this run uses.
+        info = {"config": s.given.to_dict(), "resolved": s.cfg.to_dict(), "package_version": __version__,
+                **git_commit(), "obs_dim": obs_dim, "act_dim": act_dim, "jax_version": jax.__version__}
+        (s.run_dir / RUN_MARKER).write_text(json.dumps(info, indent=1))
+        s.logger = MetricsLogger(s.run_dir, columns + EVAL_COLUMNS, s.resume_step)
+    h0 = seats[0].h  # the step counter, shared by all seeds
 
-    def save_checkpoint():
-        if not bool(agent.all_finite(state)):
-            raise NonFiniteError(f"Refusing to write a non-finite checkpoint at step {h['t']} "
-                                 f"({_nonfinite_report({}, state)}); the last good checkpoint remains.")
-        env_meta, env_arrays = envs.get_state(env)
-        arrays = {**replay.state_arrays(), **env_arrays, "obs": obs}
-        ckpt.save(run_dir / "checkpoints", h["t"], state, arrays,
-                  {"host": h, "rng": rng.bit_generator.state, "env": env_meta, "config": cfg.to_dict()},
-                  cfg.keep_checkpoints)
+    def save_checkpoints():
+        for i, s in enumerate(seats):
+            st = seat_state(i)
+            if not bool(agent.all_finite(st)):
+                raise NonFiniteError(f"Refusing to write a non-finite checkpoint at step {s.h['t']} of "
+                                     f"{s.run_dir} ({_nonfinite_report({}, st)}); the last good checkpoint "
+                                     "remains.")
+            env_meta, env_arrays = envs.get_state(s.env)
+            arrays = {**s.replay.state_arrays(), **env_arrays, "obs": s.obs}
+            ckpt.save(s.run_dir / "checkpoints", s.h["t"], st, arrays,
+                      {"host": s.h, "rng": s.rng.bit_generator.state, "env": env_meta, "config": s.cfg.to_dict()},
+                      cfg.keep_checkpoints)
+
+    def check_update(m, where):
+        if m is None or bool(np.all(m["ok"])):
+            return
+        m = jax.device_get(m)
+        bad = [i for i in range(S) if not bool(np.reshape(m["ok"], -1)[i])]
+        i = bad[0]
+        mi = m if S == 1 else {k: v[i] for k, v in m.items()}
+        who = "" if S == 1 else f" of seed {seats[i].cfg.seed}"
+        raise NonFiniteError(f"A non-finite value appeared in {where}{who}: {_nonfinite_report(mi, seat_state(i))}. "
+                             "The run stopped; no non-finite checkpoint was written and the last good one "
+                             "remains. Lower the learning rates or check the environment's rewards.")
 
     stop = {"signum": None}
 
@@ -222,112 +330,128 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=cfg.steps, initial=h["t"], unit="step", dynamic_ncols=True, mininterval=1.0,
-                   desc=cfg.env, file=sys.stderr)
+        bar = tqdm(total=cfg.steps, initial=h0["t"], unit="step", dynamic_ncols=True, mininterval=1.0,
+                   desc=cfg.env if S == 1 else f"{cfg.env} x{S} seeds", file=sys.stderr)
     last_m = None
     t_update = 0.0
     t_learn0, t_learn_steps0, first_update_s = None, 0, float("nan")
     t_start = time.perf_counter()
     try:
-        while h["t"] < cfg.steps:
+        while h0["t"] < cfg.steps:
             if stop["signum"] is not None:
-                save_checkpoint()
-                raise Interrupted(stop["signum"], h["t"])
-            t = h["t"]
+                save_checkpoints()
+                raise Interrupted(stop["signum"], h0["t"])
+            t = h0["t"]
             if t < cfg.start_steps:
-                action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+                actions = [s.rng.uniform(-1.0, 1.0, act_dim).astype(np.float32) for s in seats]
             else:
-                state, a, ainfo = agent.act(state, jnp.asarray(obs))
-                action, ainfo = jax.device_get((a, ainfo))
-                if ainfo:
-                    h["ucb_sum"] += float(ainfo["explore/ucb_bonus"])
-                    h["qstd_sum"] += float(ainfo["explore/q_std"])
-                    h["ucb_n"] += 1
-            if last_m is not None and not bool(last_m["ok"]):
-                raise NonFiniteError(f"A non-finite value appeared in the update of step {t}: "
-                                     f"{_nonfinite_report(jax.device_get(last_m), state)}. The run stopped; no "
-                                     "non-finite checkpoint was written and the last good one remains. Lower the "
-                                     "learning rates or check the environment's rewards.")
-            next_obs, reward, term, trunc, _ = env.step(action)
-            next_obs = np.asarray(next_obs, np.float32)
-            if not (np.all(np.isfinite(next_obs)) and math.isfinite(float(reward))):
-                what = "observation" if not np.all(np.isfinite(next_obs)) else "reward"
-                raise NonFiniteError(f"The environment returned a non-finite {what} at step {t + 1}. The run "
-                                     "stopped before storing it; fix the environment (or wrap it to sanitise "
-                                     "its outputs). The last good checkpoint remains.")
-            replay.add(obs, action, reward, next_obs, term)
-            h["ep_return"] += float(reward)
-            h["ep_length"] += 1
-            obs = next_obs
-            if term or trunc:
-                h["last_ep_return"], h["last_ep_length"] = h["ep_return"], h["ep_length"]
-                h["episodes"] += 1
-                h["ep_return"], h["ep_length"] = 0.0, 0
-                obs = np.asarray(env.reset()[0], np.float32)
-            h["t"] = t = t + 1
+                obs = seats[0].obs if S == 1 else np.stack([s.obs for s in seats])
+                state, a, ainfo = act(state, jnp.asarray(obs))
+                a, ainfo = jax.device_get((a, ainfo))
+                actions = [a] if S == 1 else list(a)
+                for i, s in enumerate(seats):
+                    if ainfo:
+                        s.h["ucb_sum"] += float(np.reshape(ainfo["explore/ucb_bonus"], -1)[i])
+                        s.h["qstd_sum"] += float(np.reshape(ainfo["explore/q_std"], -1)[i])
+                        s.h["ucb_n"] += 1
+            check_update(last_m, f"the update of step {t}")
+            for s, action in zip(seats, actions):
+                _env_step(s, action, t)
 
-            for _ in range(cfg.updates_per_step if t >= cfg.start_steps else 0):
-                batch = replay.sample(rng, cfg.batch_size)
+            for _ in range(cfg.updates_per_step if t + 1 >= cfg.start_steps else 0):
+                batches = [s.replay.sample(s.rng, cfg.batch_size) for s in seats]
+                batch = batches[0] if S == 1 else {k: np.stack([b[k] for b in batches]) for k in batches[0]}
                 u0 = time.perf_counter()
-                state, last_m = agent.update(state, batch)
+                state, last_m = update(state, batch)
                 if sync_timing or t_learn0 is None:
                     jax.block_until_ready(last_m)
                 u1 = time.perf_counter()
                 if t_learn0 is None:  # steady state is timed from the end of the first (compiling) update
-                    t_learn0, t_learn_steps0, first_update_s = u1, t, u1 - u0
+                    t_learn0, t_learn_steps0, first_update_s = u1, t + 1, u1 - u0
                 else:
                     t_update += u1 - u0
+            t = h0["t"]
 
             if t % cfg.log_every == 0 or t == cfg.steps:
-                row = {"train/episode_return": h["last_ep_return"], "train/episode_length": h["last_ep_length"],
-                       "train/episodes": h["episodes"]}
-                if last_m is not None:
-                    row.update({k: v for k, v in jax.device_get(last_m).items() if k != "ok"})
-                if cfg.ucb_coef > 0 and h["ucb_n"]:
-                    row["explore/ucb_bonus"] = h["ucb_sum"] / h["ucb_n"]
-                    row["explore/q_std"] = h["qstd_sum"] / h["ucb_n"]
-                    h["ucb_sum"], h["qstd_sum"], h["ucb_n"] = 0.0, 0.0, 0
-                logger.log(t, row)
-                wall = time.perf_counter() - t_start
-                logger.scalar_tb_only(t, "perf/update_share", t_update / max(wall, 1e-9))
-                if bar is not None:
-                    logger.scalar_tb_only(t, "perf/steps_per_sec", bar.format_dict.get("rate") or 0.0)
+                m = jax.device_get(last_m) if last_m is not None else None
+                for i, s in enumerate(seats):
+                    row = {"train/episode_return": s.h["last_ep_return"], "train/episode_length":
+                           s.h["last_ep_length"], "train/episodes": s.h["episodes"]}
+                    if m is not None:
+                        row.update({k: (v if S == 1 else v[i]) for k, v in m.items() if k != "ok"})
+                    if cfg.ucb_coef > 0 and s.h["ucb_n"]:
+                        row["explore/ucb_bonus"] = s.h["ucb_sum"] / s.h["ucb_n"]
+                        row["explore/q_std"] = s.h["qstd_sum"] / s.h["ucb_n"]
+                        s.h["ucb_sum"], s.h["qstd_sum"], s.h["ucb_n"] = 0.0, 0.0, 0
+                    s.logger.log(t, row)
+                    wall = time.perf_counter() - t_start
+                    s.logger.scalar_tb_only(t, "perf/update_share", t_update / max(wall, 1e-9))
+                    if bar is not None:
+                        s.logger.scalar_tb_only(t, "perf/steps_per_sec", bar.format_dict.get("rate") or 0.0)
 
             if cfg.eval_episodes > 0 and (t % cfg.eval_every == 0 or t == cfg.steps):
-                mean, std, length = evaluate(agent, state, eval_env, cfg.eval_episodes, cfg.seed, t)
-                h["last_eval"] = mean
-                logger.log(t, {"eval/return_mean": mean, "eval/return_std": std, "eval/length_mean": length})
+                for i, s in enumerate(seats):
+                    mean, std, length = evaluate(agent, seat_state(i), s.eval_env, cfg.eval_episodes, s.cfg.seed, t)
+                    s.h["last_eval"] = mean
+                    s.logger.log(t, {"eval/return_mean": mean, "eval/return_std": std, "eval/length_mean": length})
                 if bar is not None:
-                    bar.set_postfix(eval=f"{mean:.1f}", refresh=False)
+                    bar.set_postfix(eval="/".join(f"{s.h['last_eval']:.1f}" for s in seats), refresh=False)
 
             if t % cfg.checkpoint_every == 0 or t == cfg.steps:
-                save_checkpoint()
+                save_checkpoints()
             if bar is not None:
                 bar.update(1)
-        if last_m is not None and not bool(last_m["ok"]):
-            raise NonFiniteError(f"A non-finite value appeared in the last update: "
-                                 f"{_nonfinite_report(jax.device_get(last_m), state)}.")
+        check_update(last_m, "the last update")
     finally:
         if bar is not None:
             bar.close()
-        logger.close()
-        for s, old in old_handlers.items():
-            signal.signal(s, old)
-        env.close()
-        eval_env.close()
+        for s in seats:
+            if s.logger is not None:
+                s.logger.close()
+            s.env.close()
+            s.eval_env.close()
+        for sig, old in old_handlers.items():
+            signal.signal(sig, old)
     t_end = time.perf_counter()
     wall = t_end - t_start
     learn_wall = t_end - t_learn0 if t_learn0 is not None else 0.0
-    summary = {"run_dir": str(run_dir), "steps": h["t"], "last_eval_return": h["last_eval"],
-               "episodes": h["episodes"], "wall_s": wall, "compiles": agent.trace_count,
+    summary = {"run_dir": str(parent if parent is not None else dirs[0]), "steps": h0["t"],
+               "last_eval_return": h0["last_eval"], "episodes": h0["episodes"], "wall_s": wall,
+               "compiles": agent.trace_count,
                # steady state after warm-up: from the end of the first (compiling) update on
                "first_update_s": first_update_s, "learning_wall_s": learn_wall,
-               "learning_steps": h["t"] - t_learn_steps0,
+               "learning_steps": h0["t"] - t_learn_steps0,
                "update_share": t_update / learn_wall if learn_wall > 0 else float("nan")}
+    if S > 1:
+        summary.update(seeds=[s.cfg.seed for s in seats], run_dirs=[str(s.run_dir) for s in seats],
+                       last_eval_returns=[s.h["last_eval"] for s in seats])
     if not quiet:
-        print(f"done: {h['t']} steps, last evaluation return {h['last_eval']:.1f}, {wall:.0f} s, run dir {run_dir}",
+        evals = "/".join(f"{s.h['last_eval']:.1f}" for s in seats)
+        print(f"done: {h0['t']} steps, last evaluation return {evals}, {wall:.0f} s, run dir {summary['run_dir']}",
               file=sys.stderr)
     return summary
+
+
+def _env_step(s: _Seat, action, t: int) -> None:
+    """One environment step of one seed: check, store, count (SPEC: every transition goes to replay)."""
+    next_obs, reward, term, trunc, _ = s.env.step(action)
+    next_obs = np.asarray(next_obs, np.float32)
+    if not (np.all(np.isfinite(next_obs)) and math.isfinite(float(reward))):
+        what = "observation" if not np.all(np.isfinite(next_obs)) else "reward"
+        raise NonFiniteError(f"The environment returned a non-finite {what} at step {t + 1}. The run "
+                             "stopped before storing it; fix the environment (or wrap it to sanitise "
+                             "its outputs). The last good checkpoint remains.")
+    s.replay.add(s.obs, action, reward, next_obs, term)
+    h = s.h
+    h["ep_return"] += float(reward)
+    h["ep_length"] += 1
+    s.obs = next_obs
+    if term or trunc:
+        h["last_ep_return"], h["last_ep_length"] = h["ep_return"], h["ep_length"]
+        h["episodes"] += 1
+        h["ep_return"], h["ep_length"] = 0.0, 0
+        s.obs = np.asarray(s.env.reset()[0], np.float32)
+    h["t"] = t + 1
 
 
 def _main_thread() -> bool:

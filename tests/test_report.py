@@ -1,0 +1,275 @@
+"""`maxentdp report` on synthetic run directories with known numbers: table, CSV, figures, safety, CLI."""
+
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.stats import trim_mean
+
+from maxentdp.agent import Agent
+from maxentdp.cli import main
+from maxentdp.config import Config
+from maxentdp.errors import ConfigError, RunDirError
+from maxentdp.logger import EVAL_COLUMNS
+from maxentdp.report import REPORT_MARKER, build_report, collect_runs, variant_label, variant_name
+
+FIXTURE = Path(__file__).parent / "fixtures" / "run_v1"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def columns(cfg: Config) -> list:
+    """The exact column layout `maxentdp train` writes for this configuration."""
+    cols = Agent.metric_names(SimpleNamespace(cfg=cfg)) + ["train/episode_return", "train/episode_length",
+                                                          "train/episodes"]
+    if cfg.ucb_coef > 0:
+        cols += ["explore/ucb_bonus", "explore/q_std"]
+    return ["step", *cols, *EVAL_COLUMNS]
+
+
+def make_run(root: Path, rel: str, evals, steps: int = None, trial: dict = None, log_every: int = 50, **kw) -> Path:
+    """A run directory whose evaluation rows are ``evals`` = [(step, return), ...]."""
+    steps = steps if steps is not None else evals[-1][0]
+    cfg = Config(steps=steps, log_every=log_every, **kw)
+    run = root / rel
+    run.mkdir(parents=True)
+    info = {"config": cfg.to_dict(), "resolved": cfg.resolved().to_dict(), "package_version": "0.1.0",
+            "git_commit": None, "git_dirty": None}
+    (run / "config.json").write_text(json.dumps(info, indent=1))
+    if trial is not None:
+        (run / "trial.json").write_text(json.dumps(trial))
+    cols = columns(cfg)
+    ev = dict(evals)
+    with open(run / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols, restval="")
+        w.writeheader()
+        for t in range(log_every, max(ev) + 1, log_every):
+            w.writerow({"step": t, **{c: repr(0.5 + t / 1000) for c in cols[1:-3]}})
+            if t in ev:
+                w.writerow({"step": t, "eval/return_mean": repr(float(ev[t])), "eval/return_std": "1.0",
+                            "eval/length_mean": "1000.0"})
+    return run
+
+
+def evals_ending(final: float, last: int = 300, every: int = 100):
+    return [(s, final * s / last) for s in range(every, last + 1, every)]
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    """Two tasks, every figure's ingredients, one incomplete run and three unusable ones."""
+    root = tmp_path_factory.mktemp("runs")
+    for seed, final in enumerate([1, 2, 3, 4, 100]):
+        make_run(root, f"t1/HalfCheetah-v5/vanilla/seed{seed}", evals_ending(final), env="HalfCheetah-v5", seed=seed)
+    for seed in range(2):
+        make_run(root, f"t1/HalfCheetah-v5/auto-alpha+rnd/seed{seed}", evals_ending(10 + seed),
+                 env="HalfCheetah-v5", seed=seed, auto_alpha=True, rnd=True)
+        make_run(root, f"t1/Swimmer-v5/ucb/seed{seed}", evals_ending(40 + 2 * seed), env="Swimmer-v5", seed=seed,
+                 ucb_coef=0.1, critics=5)
+        make_run(root, f"t1/Swimmer-v5/vanilla/seed{seed}", evals_ending(50 + seed), env="Swimmer-v5", seed=seed)
+    # incomplete: configured for 400 steps, evaluated up to 300
+    make_run(root, "t1/Swimmer-v5/rnd/seed0", evals_ending(70), steps=400, env="Swimmer-v5", rnd=True)
+    # a custom task with a single seed and a sweep-given variant name
+    make_run(root, "other/Pendulum-v1/custom/seed0", evals_ending(-150.0), env="Pendulum-v1",
+             trial={"experiment": "other", "env": "Pendulum-v1", "variant": "my-variant", "seed": 0, "steps": 300})
+    bad = root / "broken/badjson"
+    bad.mkdir(parents=True)
+    (bad / "config.json").write_text("{not json")
+    nometrics = make_run(root, "broken/nometrics", evals_ending(1.0), env="Swimmer-v5")
+    (nometrics / "metrics.csv").unlink()
+    shutil.copytree(FIXTURE, root / "broken/noevals")  # a real run with eval_episodes 0
+    # ignored: a backup of `train --overwrite` and anything under checkpoints/
+    make_run(root, "t1/Swimmer-v5/vanilla/seed0.old-20250101-000000", evals_ending(999.0), env="Swimmer-v5")
+    make_run(root, "t1/Swimmer-v5/vanilla/seed1/checkpoints/x", evals_ending(999.0), env="Swimmer-v5")
+    return root
+
+
+@pytest.fixture(scope="module")
+def report(tree, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rep") / "report"
+    return out, build_report(tree, out, n_bootstrap=200)
+
+
+def rows_by(res):
+    return {(r["task"], r["variant"]): r for r in res["rows"]}
+
+
+def test_variant_names_and_labels():
+    def name(**kw):
+        return variant_name(Config(**kw).resolved().to_dict())
+    assert name() == "vanilla"
+    assert name(rnd=True) == "rnd"
+    assert name(auto_alpha=True) == "auto-alpha"
+    assert name(auto_alpha=True, rnd=True) == "auto-alpha+rnd"
+    assert name(ucb_coef=0.01, critics=5) == "ucb-0.01-n5"
+    assert name(ucb_coef=0.1, critics=10) == "ucb-0.1-n10"
+    assert name(algo="sac") == "sac-vanilla"        # SAC always learns alpha: not repeated in the name
+    assert name(algo="sac", rnd=True) == "sac-rnd"
+    assert variant_label("vanilla") == "Vanilla"
+    assert variant_label("auto-alpha+rnd") == "Auto-alpha + RND"
+    assert variant_label("ucb-0.01-n5") == "UCB λ=0.01, N=5"
+    assert variant_label("sac-vanilla") == "SAC"
+    assert variant_label("something-else") == "something-else"
+
+
+def test_collect_runs_finds_every_run_and_the_reasons(tree):
+    runs = collect_runs(tree)
+    rels = {r.rel for r in runs}
+    assert len(runs) == 5 + 2 * 3 + 1 + 1 + 3
+    assert not any(".old-" in r or "checkpoints" in r for r in rels)
+    skip = {r.rel: r.skip for r in runs if r.skip}
+    assert set(skip) == {"broken/badjson", "broken/nometrics", "broken/noevals"}
+    assert "config.json" in skip["broken/badjson"] and "metrics.csv" in skip["broken/nometrics"]
+    assert "evaluation" in skip["broken/noevals"]
+    custom = next(r for r in runs if r.env == "Pendulum-v1")
+    assert custom.variant == "my-variant" and custom.experiment == "other"   # trial.json wins
+
+
+def test_table_numbers(report):
+    _, res = report
+    rows = rows_by(res)
+    finals = np.array([1, 2, 3, 4, 100.0])
+    r = rows[("HalfCheetah-v5", "vanilla")]
+    assert r["n"] == 5 and r["label"] == "Vanilla"
+    assert r["mean"] == pytest.approx(22.0)
+    assert r["std"] == pytest.approx(np.std(finals, ddof=1))
+    assert r["iqm"] == pytest.approx(3.0) == pytest.approx(trim_mean(finals, 0.25))
+    assert r["iqm_lo"] <= 3.0 <= r["iqm_hi"] and r["iqm_lo"] >= 1 and r["iqm_hi"] <= 100
+    assert (r["seed_mean"], r["seed_std"]) == (10881.7, 56.5)
+    assert r["diff"] == pytest.approx(22.0 - 10881.7)
+    assert not r["incomplete"]
+    r = rows[("HalfCheetah-v5", "auto-alpha+rnd")]
+    assert r["mean"] == pytest.approx(10.5) and r["seed_mean"] == 10820.7
+    r = rows[("Swimmer-v5", "ucb-0.1-n5")]
+    assert r["mean"] == pytest.approx(41.0) and r["seed_mean"] == 47.6 and math.isnan(r["seed_std"])
+    assert r["diff"] == pytest.approx(41.0 - 47.6)
+    r = rows[("Pendulum-v1", "my-variant")]   # one seed, unknown to the seed report
+    assert r["n"] == 1 and r["mean"] == pytest.approx(-150.0)
+    assert math.isnan(r["std"]) and math.isnan(r["iqm_lo"]) and math.isnan(r["seed_mean"]) and math.isnan(r["diff"])
+    # the seed report's order of tasks and variants, then the others
+    assert [(r["task"], r["variant"]) for r in res["rows"]] == [
+        ("HalfCheetah-v5", "vanilla"), ("HalfCheetah-v5", "auto-alpha+rnd"), ("Swimmer-v5", "vanilla"),
+        ("Swimmer-v5", "rnd"), ("Swimmer-v5", "ucb-0.1-n5"), ("Pendulum-v1", "my-variant")]
+    assert res["runs"] == 13 and res["found"] == 16
+
+
+def test_incomplete_and_skipped_are_reported(report):
+    out, res = report
+    r = rows_by(res)[("Swimmer-v5", "rnd")]
+    assert r["incomplete"] == 1 and r["min_step"] == 300 and r["steps"] == 400
+    assert r["mean"] == pytest.approx(70.0)  # still included
+    md = (out / "report.md").read_text()
+    assert "70.0 (–) †" in md and "step 300 of 400" in md
+    assert "`t1/Swimmer-v5/rnd/seed0`: last evaluation at step 300 of 400" in md
+    assert len(res["skipped"]) == 3
+    for rel in ("broken/badjson", "broken/nometrics", "broken/noevals"):
+        assert f"`{rel}`" in md
+
+
+def test_final_evals_averages_the_last_k(tmp_path):
+    make_run(tmp_path / "runs", "a", [(100, 10.0), (200, 20.0), (300, 60.0)], env="Hopper-v5")
+    for k, want in [(1, 60.0), (2, 40.0), (5, 30.0)]:
+        res = build_report(tmp_path / "runs", tmp_path / f"out{k}", final_evals=k, n_bootstrap=100, figures=False)
+        assert res["rows"][0]["mean"] == pytest.approx(want)
+        assert res["rows"][0]["seed_mean"] == 3524.3
+    assert "last 2 evaluations" in (tmp_path / "out2" / "table1.md").read_text()
+
+
+def test_csv_parses_back_to_the_same_numbers(report):
+    out, res = report
+    with open(out / "table1.csv", newline="") as f:
+        lines = list(csv.DictReader(f))
+    assert len(lines) == len(res["rows"])
+    for line, row in zip(lines, res["rows"]):
+        assert (line["task"], line["variant"], int(line["n"])) == (row["task"], row["variant"], row["n"])
+        for k in ("mean", "std", "iqm", "iqm_lo", "iqm_hi", "seed_mean", "seed_std", "diff"):
+            if math.isnan(row[k]):
+                assert line[k] == ""
+            else:
+                assert float(line[k]) == row[k]
+
+
+def test_figures_and_report_md(report):
+    import matplotlib.image as mpimg
+    out, res = report
+    for name in ("fig1_learning_curves", "fig2_ucb", "fig3_alpha_rnd"):
+        png, pdf = out / f"{name}.png", out / f"{name}.pdf"
+        assert str(png) in res["files"] and str(pdf) in res["files"]
+        assert png.read_bytes()[:8] == PNG_SIGNATURE
+        img = mpimg.imread(png)
+        assert img.ndim >= 2 and img.shape[0] > 100 and img.shape[1] > 100
+        assert pdf.read_bytes()[:4] == b"%PDF"
+    md = (out / "report.md").read_text()
+    assert md.splitlines()[0] == REPORT_MARKER
+    for name in ("fig1_learning_curves", "fig2_ucb", "fig3_alpha_rnd"):
+        assert f"]({name}.png)" in md
+    assert "| HalfCheetah-v5 | Vanilla | 5 | 22.0 (" in md and "10881.7 (56.5)" in md and "-10859.7" in md
+    assert "UCB λ=0.1, N=5" in md and "-v3" in md and "1e6" in md and "ddof = 1" in md
+    assert (out / "table1.md").read_text() in md
+
+
+def test_rerun_into_an_earlier_report_and_figure2_skipped(report, tmp_path):
+    out, _ = report
+    runs = tmp_path / "runs"
+    make_run(runs, "HalfCheetah-v5/vanilla/seed0", evals_ending(5.0), env="HalfCheetah-v5")
+    make_run(runs, "HalfCheetah-v5/vanilla/seed1", [(100, 1.0), (250, 7.0)], env="HalfCheetah-v5", seed=1)
+    mine = tmp_path / "copy"
+    shutil.copytree(out, mine)
+    (mine / "keep.txt").write_text("user file")
+    res = build_report(runs, mine, n_bootstrap=100)
+    assert res["runs"] == 2 and [r["variant"] for r in res["rows"]] == ["vanilla"]
+    assert not (mine / "fig2_ucb.png").exists() and not (mine / "fig2_ucb.pdf").exists()
+    assert (mine / "fig1_learning_curves.png").stat().st_size > 0
+    assert (mine / "fig3_alpha_rnd.png").stat().st_size > 0   # both panels say there is no data
+    md = (mine / "report.md").read_text()
+    assert "Figure 2 was not drawn" in md and "fig2_ucb.png" not in md
+    assert (mine / "keep.txt").read_text() == "user file"
+
+
+def test_refuses_a_foreign_out_dir(tree, tmp_path):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("precious")
+    (out / "report.md").write_text("# my own report\n")
+    with pytest.raises(RunDirError, match="does not hold an earlier maxentdp report"):
+        build_report(tree, out, n_bootstrap=100)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "report.md"]
+    assert (out / "notes.txt").read_text() == "precious" and (out / "report.md").read_text() == "# my own report\n"
+
+
+def test_bad_arguments(tree, tmp_path):
+    with pytest.raises(ConfigError, match="final-evals"):
+        build_report(tree, tmp_path / "o", final_evals=0)
+    with pytest.raises(ConfigError, match="bootstrap"):
+        build_report(tree, tmp_path / "o", n_bootstrap=50)
+    with pytest.raises(RunDirError, match="does not exist"):
+        build_report(tmp_path / "nope", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_empty_runs_dir_is_one_paragraph(tmp_path):
+    (tmp_path / "runs" / "sub").mkdir(parents=True)
+    with pytest.raises(RunDirError) as e:
+        build_report(tmp_path / "runs", tmp_path / "out")
+    msg = str(e.value)
+    assert "No run directories found" in msg and "config.json" in msg and "\n" not in msg
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    make_run(runs, "Swimmer-v5/vanilla/seed0", evals_ending(45.0), env="Swimmer-v5")
+    out = tmp_path / "out"
+    assert main(["report", str(runs), "--out", str(out), "--bootstrap", "100"]) == 0
+    printed = capsys.readouterr().out
+    assert "| Swimmer-v5 | Vanilla | 1 | 45.0 (–) |" in printed and str(out / "report.md") in printed
+    assert (out / "report.md").exists() and (out / "table1.csv").exists()
+    assert main(["report", str(tmp_path / "missing"), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("maxentdp: error: RUNS_DIR") and "does not exist" in err and "Traceback" not in err
+    assert main(["report", str(runs), "--out", str(tmp_path / "o3"), "--final-evals", "0"]) == 2
+    assert "--final-evals" in capsys.readouterr().err
