@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import signal
 import sys
 import textwrap
 import typing
+from pathlib import Path
 
 from . import __version__
 from .config import PRESETS, Config, make_config
@@ -114,6 +116,40 @@ def build_parser() -> argparse.ArgumentParser:
                     help="candidate actions per step (default: the run's --eval-candidates; 1 = plain sample)")
     ev.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
+    sw = sub.add_parser(
+        "sweep", help="run an experiment's grid of trials (tasks x variants x seeds), locally or on Ray",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=textwrap.dedent("""\
+            Run every trial of an experiment file as a `maxentdp train` process. Rerunning the same
+            command skips finished trials, resumes interrupted ones from their checkpoints and retries
+            failed ones (configuration errors are not retried). Examples:
+              maxentdp sweep --list
+              maxentdp sweep seed-table1 --runs-dir runs/ --parallel 2
+              maxentdp sweep seed-table1 --runs-dir /shared/runs --backend ray --address auto --gpus-per-trial 0.5
+              maxentdp sweep quick --runs-dir runs/try --only 'Pendulum-v1/*' --seeds 0 --steps 3000"""))
+    sw.add_argument("experiment", nargs="?", help="a shipped experiment name (see --list) or the path of a .toml file")
+    sw.add_argument("--list", action="store_true", help="list the shipped experiments and exit")
+    sw.add_argument("--show", action="store_true", help="print the experiment file and exit")
+    sw.add_argument("--dry-run", action="store_true", help="print each trial, its state and its command; run nothing")
+    sw.add_argument("--runs-dir", default="runs", help="where trials go: RUNS_DIR/<experiment>/<env>/<variant>/"
+                                                       "seed<k> (default runs)")
+    sw.add_argument("--backend", choices=["local", "ray"], default="local",
+                    help="local processes (default) or Ray tasks (pip install 'maxentdp[ray]')")
+    sw.add_argument("--parallel", type=int, default=1, help="local backend: trials at once (default 1)")
+    sw.add_argument("--address", default=None,
+                    help="ray backend: address of an existing cluster (e.g. auto or ray://head:10001); default: "
+                         "start a local Ray instance")
+    sw.add_argument("--cpus-per-trial", type=float, default=1.0, help="ray backend: CPUs each trial reserves")
+    sw.add_argument("--gpus-per-trial", type=float, default=0.0, help="ray backend: GPUs each trial reserves")
+    sw.add_argument("--retries", type=int, default=2, help="retries of a failing trial before it is reported "
+                                                          "failed (default 2)")
+    sw.add_argument("--seeds", type=_ints, default=None, metavar="INTS", help="override the experiment's seeds")
+    sw.add_argument("--steps", type=int, default=None, help="override the experiment's step budget")
+    sw.add_argument("--preset", choices=sorted(PRESETS), default=None, help="override the experiment's preset")
+    sw.add_argument("--only", action="append", default=None, metavar="ENV[/VARIANT]",
+                    help="run only matching trials (glob patterns; repeatable), e.g. --only HalfCheetah-v5/rnd "
+                         "--only 'Swimmer-v5/ucb-*'")
+
     rp = sub.add_parser(
         "report", help="Table 1 and Figures 1-3 of the seed report from the runs under a directory",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -191,6 +227,8 @@ def _dispatch(args) -> int:
             print(f"{r['run_dir']} step {r['step']}: return {r['return_mean']:.2f} +- {r['return_std']:.2f} over "
                   f"{r['episodes']} episodes (mean length {r['length_mean']:.0f})")
         return 0
+    if args.command == "sweep":
+        return _sweep(args)
     if args.command == "report":
         from .report import cli_report
         return cli_report(args)
@@ -204,6 +242,48 @@ def _dispatch(args) -> int:
             return 0
         return 2
     raise AssertionError(args.command)
+
+
+def _sweep(args) -> int:
+    from . import experiments, sweep
+    from .errors import ConfigError
+    if args.list:
+        for name, path in experiments.shipped().items():
+            exp = experiments.load(str(path))
+            print(f"{name:14s} {len(exp.trials):4d} trials  {exp.description}")
+        return 0
+    if not args.experiment:
+        raise ConfigError("Name an experiment: `maxentdp sweep EXPERIMENT --runs-dir DIR` (shipped ones: "
+                          "`maxentdp sweep --list`; or the path of your own .toml file).")
+    if args.show:
+        print(experiments.resolve(args.experiment).read_text())
+        return 0
+    exp = experiments.load(args.experiment, seeds=args.seeds, steps=args.steps, preset=args.preset, only=args.only)
+    if args.dry_run:
+        exp_dir = (Path(args.runs_dir) / exp.name).resolve()
+        for t in exp.trials:
+            rd = t.run_dir(exp_dir)
+            done = sweep.reached_step(rd)
+            state = "done" if done >= t.config.steps else f"resume from {done}" if done else "new"
+            print(f"{t.key:40s} {state:18s} {' '.join(sweep.trial_command(t, rd, python='python'))}")
+        return 0
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    records = sweep.run_sweep(exp, Path(args.runs_dir), backend=args.backend, parallel=args.parallel,
+                              retries=args.retries, address=args.address, cpus=args.cpus_per_trial,
+                              gpus=args.gpus_per_trial)
+    print(sweep.summary_table(records))
+    bad = sweep.failed(records)
+    if bad:
+        print(f"maxentdp: {len(bad)} of {len(records)} trials did not finish ({', '.join(bad[:5])}"
+              f"{', ...' if len(bad) > 5 else ''}); see their logs in {Path(args.runs_dir) / exp.name / 'logs'}. "
+              "Fix the cause and rerun the same command: finished trials are skipped.", file=sys.stderr)
+        return 1
+    print(f"all {len(records)} trials done. Next: maxentdp report {args.runs_dir} --out report/", file=sys.stderr)
+    return 0
 
 
 if __name__ == "__main__":

@@ -151,5 +151,17 @@ class HugeReward(_RewardFault):
         return 3e38
 
 
-for _cls in (Good, ResetNoInfo, OldStepApi, Unseeded, WrongShape, WrongDtype, NaNObs, NaNReward, HugeReward):
+class Crashing(_Good):
+    """Raises (a bug in the environment, not a configuration error) after 60 steps in all."""
+
+    total = 0
+
+    def step(self, action):
+        self.total += 1
+        if self.total > 60:
+            raise RuntimeError("simulated crash inside the environment")
+        return super().step(action)
+
+
+for _cls in (Good, Crashing, ResetNoInfo, OldStepApi, Unseeded, WrongShape, WrongDtype, NaNObs, NaNReward, HugeReward):
     gym.register(f"{_cls.__name__}-v0", entry_point=_cls, max_episode_steps=None)

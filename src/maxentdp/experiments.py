@@ -1,0 +1,176 @@
+"""Experiment files: a TOML grid of tasks x variants x seeds, expanded into validated trials."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import fnmatch
+import re
+import sys
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from .config import Config, make_config, validate
+from .errors import ConfigError
+
+SHIPPED = Path(__file__).resolve().parent / "experiments"
+_TOP = {"description", "preset", "steps", "seeds", "options", "variants", "grid"}
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+\-]*$")
+_NOT_OPTIONS = {"env", "seed", "steps", "preset"}  # set by the grid, not by a variant
+
+
+@dataclasses.dataclass(frozen=True)
+class Trial:
+    env: str
+    variant: str
+    seed: int
+    config: Config
+
+    @property
+    def key(self) -> str:
+        return f"{self.env}/{self.variant}/seed{self.seed}"
+
+    def run_dir(self, exp_dir: Path) -> Path:
+        return Path(exp_dir) / self.env.replace("/", "_").replace(":", "_") / self.variant / f"seed{self.seed}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    name: str
+    path: Path
+    description: str
+    trials: tuple
+
+    @property
+    def envs(self) -> list[str]:
+        return sorted({t.env for t in self.trials})
+
+
+def shipped() -> dict[str, Path]:
+    """The experiments that come with the package, by name."""
+    return {p.stem: p for p in sorted(SHIPPED.glob("*.toml"))}
+
+
+def resolve(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"Experiment file {p} does not exist. Give the path of a TOML file, or the name of a "
+                              f"shipped experiment ({', '.join(shipped())}; `maxentdp sweep --list`).")
+        return p
+    ships = shipped()
+    if name_or_path not in ships:
+        close = difflib.get_close_matches(name_or_path, list(ships), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"Unknown experiment {name_or_path!r}.{hint} Shipped experiments: {', '.join(ships)} "
+                          "(`maxentdp sweep --list`); or give the path of your own .toml file.")
+    return ships[name_or_path]
+
+
+def _fail(path: Path, what: str) -> None:
+    raise ConfigError(f"{path}: {what} See the commented example `maxentdp sweep --show seed-table1` for the "
+                      "format.")
+
+
+def _check_options(path: Path, where: str, opts) -> dict:
+    if not isinstance(opts, dict):
+        _fail(path, f"{where} must be a table of options.")
+    fields = {f.name for f in dataclasses.fields(Config)} - _NOT_OPTIONS
+    for k in opts:
+        if k not in fields:
+            close = difflib.get_close_matches(k, list(fields), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            what = ("is set by the grid (envs, seeds, steps, preset at the top level)" if k in _NOT_OPTIONS
+                    else "is not a `maxentdp train` option" + hint)
+            _fail(path, f"{where}: {k!r} {what}; options are written with underscores, e.g. auto_alpha = true.")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
+
+
+def load(name_or_path: str, seeds=None, steps: int | None = None, preset: str | None = None,
+         only=None) -> Experiment:
+    """Read, validate and expand an experiment; overrides for quick looks; ``only`` = ENV[/VARIANT] globs."""
+    path = resolve(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"Cannot read the experiment file {path} ({e}).") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path} is not valid TOML: {e}. Fix the file (https://toml.io).") from None
+    unknown = set(data) - _TOP
+    if unknown:
+        _fail(path, f"unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(_TOP)}.")
+    options = _check_options(path, "[options]", data.get("options", {}))
+    variants = data.get("variants", {})
+    if not isinstance(variants, dict) or not variants:
+        _fail(path, "it defines no [variants.NAME] table.")
+    variants = {n: _check_options(path, f"[variants.{n}]", v) for n, v in variants.items()}
+    for n in variants:
+        if not _NAME.match(n):
+            _fail(path, f"variant name {n!r} must be letters, digits and . _ + - (it names a directory).")
+    grid = data.get("grid", [])
+    if not isinstance(grid, list) or not grid:
+        _fail(path, "it has no [[grid]] block (envs = [...], variants = [...]).")
+    seeds = list(data.get("seeds", [0])) if seeds is None else list(seeds)
+    if not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        _fail(path, f"seeds must be distinct non-negative integers, got {seeds!r}.")
+    preset = preset or data.get("preset", "paper")
+    steps = steps if steps is not None else data.get("steps")
+    pairs = []
+    for i, block in enumerate(grid):
+        if not isinstance(block, dict) or set(block) - {"envs", "variants"} or not block.get("envs"):
+            _fail(path, f"[[grid]] block {i + 1} needs envs = [...] and optionally variants = [...] (nothing else).")
+        names = block.get("variants", list(variants))
+        for v in names:
+            if v not in variants:
+                _fail(path, f"[[grid]] block {i + 1} uses variant {v!r}, which has no [variants.{v}] table.")
+        pairs += [(e, v) for e in block["envs"] for v in names if (e, v) not in pairs]
+    if only:
+        keep = [(e, v) for e, v in pairs if any(_matches(pat, e, v) for pat in only)]
+        if not keep:
+            raise ConfigError(f"--only {' '.join(only)} matches none of {path.stem}'s task/variant pairs, e.g. "
+                              f"{pairs[0][0]}/{pairs[0][1]}. Use ENV, ENV/VARIANT or glob patterns such as '*/rnd'.")
+        pairs = keep
+    trials = []
+    for env, v in pairs:
+        for seed in seeds:
+            kw = {**options, **variants[v], "env": env, "seed": seed}
+            if steps is not None:
+                kw["steps"] = steps
+            try:
+                cfg = make_config(preset, **kw)
+                validate(cfg)
+            except TypeError as e:
+                raise ConfigError(f"{path}: variant {v!r}: {e}.") from None
+            except ConfigError as e:
+                raise ConfigError(f"{path}: variant {v!r} on {env}: {e}") from None
+            trials.append(Trial(env, v, seed, cfg))
+    return Experiment(path.stem, path, str(data.get("description", "")), tuple(trials))
+
+
+def _matches(pattern: str, env: str, variant: str) -> bool:
+    env_pat, _, var_pat = pattern.partition("/")
+    return fnmatch.fnmatchcase(env, env_pat) and fnmatch.fnmatchcase(variant, var_pat or "*")
+
+
+def train_args(cfg: Config) -> list[str]:
+    """The `maxentdp train` options that reproduce ``cfg`` (every field that differs from its preset)."""
+    base = make_config(cfg.preset)
+    args = ["--preset", cfg.preset]
+    for f in dataclasses.fields(Config):
+        v = getattr(cfg, f.name)
+        if f.name == "preset" or (v == getattr(base, f.name) and f.name not in ("env", "seed", "steps")):
+            continue
+        if v is None:
+            continue
+        opt = "--" + f.name.replace("_", "-")
+        if isinstance(v, bool):
+            args.append(opt if v else "--no-" + f.name.replace("_", "-"))
+        elif isinstance(v, tuple):
+            args += [opt, ",".join(map(str, v))]
+        else:
+            args += [opt, str(v)]
+    return args

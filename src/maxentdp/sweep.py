@@ -1,0 +1,282 @@
+"""Run an experiment's trials as `maxentdp train` processes, locally or as Ray tasks; restartable.
+
+Each trial is one ordinary run directory ``RUNS_DIR/<experiment>/<env>/<variant>/seed<k>``. A
+trial whose newest checkpoint reached its step budget is skipped; one with a checkpoint is
+resumed; one that fails is retried (resuming) up to ``retries`` times; a configuration error
+(exit status 2) is not retried. The sweep's own state is only what is on disk, so rerunning the
+same command after a crash, a Ctrl-C or a lost node continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from . import checkpoint as ckpt
+from .errors import ConfigError
+from .experiments import Experiment, Trial, train_args
+
+EXIT_CONFIG = 2          # `maxentdp train` exit status for a user/configuration error (never retried)
+EXIT_INTERRUPTED = 130   # stopped by a signal after writing a checkpoint
+
+
+def reached_step(run_dir: Path) -> int:
+    """Step of the newest checkpoint of a run directory (0 when none)."""
+    found = ckpt.list_checkpoints(Path(run_dir) / "checkpoints")
+    return int(found[-1].name.split("_")[-1]) if found else 0
+
+
+def trial_command(trial: Trial, run_dir: Path, python: str | None = None) -> list[str]:
+    """The `maxentdp train` command of a trial: a new run, or a resume when a checkpoint exists."""
+    base = [python or sys.executable, "-m", "maxentdp", "train"]
+    if reached_step(run_dir) > 0:
+        return base + ["--resume", str(run_dir), "--steps", str(trial.config.steps), "--no-progress"]
+    # a directory without any checkpoint holds nothing worth keeping but is moved aside, not deleted
+    return base + train_args(trial.config) + ["--run-dir", str(run_dir), "--overwrite", "--no-progress"]
+
+
+def run_trial_process(cmd: list[str], log_path: str, procs: set | None = None) -> int:
+    """Run one trial's command, appending its output to ``log_path``; returns the exit status."""
+    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "a") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
+        log.flush()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        if procs is not None:
+            procs.add(proc)
+        try:
+            return proc.wait()
+        except BaseException:  # this process is stopping (Ray cancelled the task): stop the trial cleanly
+            stop_process(proc)
+            raise
+        finally:
+            if procs is not None:
+                procs.discard(proc)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    """SIGTERM (the trial writes a checkpoint and exits 130), then SIGKILL if it does not stop in time."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def _ray_trial(trial: Trial, run_dir: str, log: str) -> int:
+    """A Ray task: on the worker, with its own python; the runs dir must be on a shared file system."""
+    return run_trial_process(trial_command(trial, Path(run_dir)), log)
+
+
+# ------------------------------------------------------------------------------------------------
+# Backends: submit(trial, cmd, log) -> handle; wait() -> [(handle, exit status)] of finished ones
+# ------------------------------------------------------------------------------------------------
+
+class LocalBackend:
+    def __init__(self, parallel: int):
+        self.pool = cf.ThreadPoolExecutor(max_workers=parallel)
+        self.capacity = parallel
+        self.futures = {}
+        self.procs = set()
+
+    def submit(self, trial: Trial, run_dir: Path, log: Path):
+        fut = self.pool.submit(run_trial_process, trial_command(trial, run_dir), str(log), self.procs)
+        self.futures[fut] = trial
+        return fut
+
+    def wait(self):
+        done, _ = cf.wait(list(self.futures), return_when=cf.FIRST_COMPLETED)
+        out = []
+        for fut in done:
+            self.futures.pop(fut)
+            try:
+                out.append((fut, fut.result()))
+            except Exception as e:  # the launcher itself failed (e.g. no such python)
+                out.append((fut, f"launch failed: {type(e).__name__}: {e}"))
+        return out
+
+    def close(self):
+        for fut in self.futures:
+            fut.cancel()
+        for proc in list(self.procs):  # only while stopping early: running trials checkpoint and exit
+            stop_process(proc)
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayBackend:
+    """Each trial is a Ray task with ``cpus``/``gpus`` resources; Ray places it on any node."""
+
+    def __init__(self, address: str | None, cpus: float, gpus: float):
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError("--backend ray needs Ray: `pip install 'maxentdp[ray]'` (or `pip install ray`) on "
+                              "this machine and on every node of the cluster.") from None
+        self.ray = ray
+        self.started = not ray.is_initialized()
+        if self.started:
+            if address:
+                ray.init(address=address)
+            else:  # a local Ray instance on this machine
+                ray.init(include_dashboard=False, log_to_driver=False)
+        self._task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=0)(_ray_trial)
+        self.capacity = None  # Ray queues the tasks; its resources decide how many run at once
+        self.refs = {}
+
+    def submit(self, trial: Trial, run_dir: Path, log: Path):
+        ref = self._task.remote(trial, str(run_dir), str(log))
+        self.refs[ref] = trial
+        return ref
+
+    def wait(self):
+        done, _ = self.ray.wait(list(self.refs), num_returns=1)
+        out = []
+        for ref in done:
+            self.refs.pop(ref)
+            try:
+                out.append((ref, self.ray.get(ref)))
+            except Exception as e:  # worker or node lost
+                out.append((ref, f"ray task failed: {type(e).__name__}: {str(e).splitlines()[0][:200]}"))
+        return out
+
+    def close(self):
+        if self.refs:  # only while stopping early: the tasks stop their trials, which checkpoint
+            for ref in self.refs:
+                self.ray.cancel(ref)
+            self.ray.wait(list(self.refs), num_returns=len(self.refs), timeout=150)
+        if self.started:
+            self.ray.shutdown()
+
+
+# ------------------------------------------------------------------------------------------------
+
+def final_eval(run_dir: Path) -> float:
+    """The last evaluation return in a run's metrics.csv (nan when none)."""
+    try:
+        with open(Path(run_dir) / "metrics.csv", newline="") as f:
+            vals = [r["eval/return_mean"] for r in csv.DictReader(f) if r.get("eval/return_mean")]
+        return float(vals[-1]) if vals else float("nan")
+    except (OSError, ValueError, KeyError):
+        return float("nan")
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _save_experiment_copy(exp: Experiment, exp_dir: Path) -> None:
+    """Keep the experiment file with its runs; a changed file is stored beside, never over, the old."""
+    text = exp.path.read_text()
+    dst = exp_dir / "experiment.toml"
+    if dst.exists() and dst.read_text() != text:
+        dst = exp_dir / f"experiment.{time.strftime('%Y%m%d-%H%M%S')}.toml"
+        print(f"note: {exp.path} differs from the copy kept with these runs; this version is saved as {dst.name}",
+              file=sys.stderr)
+    if not dst.exists():
+        dst.write_text(text)
+
+
+def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel: int = 1, retries: int = 2,
+              address: str | None = None, cpus: float = 1.0, gpus: float = 0.0, quiet: bool = False) -> dict:
+    """Run every unfinished trial; returns {trial key: record}. Records are also kept in sweep.json."""
+    if parallel < 1 or retries < 0 or cpus < 0 or gpus < 0:
+        raise ConfigError(f"Invalid sweep resources (--parallel={parallel}, --retries={retries}, --cpus-per-trial="
+                          f"{cpus}, --gpus-per-trial={gpus}): use --parallel >= 1 and non-negative others.")
+    exp_dir = (Path(runs_dir) / exp.name).resolve()
+    exp_dir.mkdir(parents=True, exist_ok=True)
+    _save_experiment_copy(exp, exp_dir)
+    status_path = exp_dir / "sweep.json"
+    records = {}
+    todo = []
+    for t in exp.trials:
+        rd = t.run_dir(exp_dir)
+        rec = {"env": t.env, "variant": t.variant, "seed": t.seed, "steps": t.config.steps, "run_dir": str(rd),
+               "log": str(exp_dir / "logs" / f"{t.env.replace('/', '_')}.{t.variant}.seed{t.seed}.log"),
+               "attempts": 0, "status": "pending", "exit": None}
+        if reached_step(rd) >= t.config.steps and (rd / "config.json").exists():
+            rec["status"] = "done (skipped)"
+            rec["final_eval"] = final_eval(rd)
+        else:
+            todo.append(t)
+        records[t.key] = rec
+
+    def save_status():
+        _write_json(status_path, {"experiment": exp.name, "file": str(exp.path), "updated": time.strftime("%F %T"),
+                                  "trials": records})
+
+    save_status()
+    if not quiet:
+        print(f"sweep {exp.name}: {len(exp.trials)} trials, {len(exp.trials) - len(todo)} already done, "
+              f"{len(todo)} to run ({backend}{f', {parallel} at a time' if backend == 'local' else ''}); "
+              f"logs in {exp_dir / 'logs'}", file=sys.stderr)
+    if not todo:
+        return records
+    be = LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus)
+    queue = list(todo)
+    running = {}
+    started = {}
+    try:
+        while queue or running:
+            while queue and (be.capacity is None or len(running) < be.capacity):
+                t = queue.pop(0)
+                rec = records[t.key]
+                rec["attempts"] += 1
+                rec["status"] = "running"
+                started[t.key] = time.time()
+                running[be.submit(t, Path(rec["run_dir"]), Path(rec["log"]))] = t
+            save_status()
+            for handle, rc in be.wait():
+                t = running.pop(handle)
+                rec = records[t.key]
+                rec["exit"] = rc
+                rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.time() - started[t.key], 1)
+                rd = Path(rec["run_dir"])
+                if rd.is_dir():
+                    _write_json(rd / "trial.json", {"experiment": exp.name, "env": t.env, "variant": t.variant,
+                                                    "seed": t.seed, "steps": t.config.steps})
+                if rc == 0 and reached_step(rd) >= t.config.steps:
+                    rec["status"] = "done"
+                    rec["final_eval"] = final_eval(rd)
+                elif rc == EXIT_CONFIG:
+                    rec["status"] = "config error"
+                elif rec["attempts"] <= retries:
+                    rec["status"] = "retrying"
+                    queue.append(t)
+                else:
+                    rec["status"] = "failed"
+                if not quiet:
+                    print(f"[{sum(r['status'].startswith('done') for r in records.values())}/{len(records)}] "
+                          f"{t.key}: {rec['status']} (exit {rc}, attempt {rec['attempts']})", file=sys.stderr)
+                save_status()
+    except KeyboardInterrupt:
+        for t in running.values():
+            records[t.key]["status"] = "interrupted"
+        save_status()
+        raise
+    finally:
+        be.close()
+    return records
+
+
+def summary_table(records: dict) -> str:
+    rows = [("trial", "status", "attempts", "final eval", "wall s")]
+    for key, r in records.items():
+        fe = r.get("final_eval")
+        rows.append((key, r["status"], str(r["attempts"]), "" if fe is None else f"{fe:.1f}",
+                     "" if "wall_s" not in r else f"{r['wall_s']:.0f}"))
+    widths = [max(len(row[i]) for row in rows) for i in range(5)]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows)
+
+
+def failed(records: dict) -> list[str]:
+    return [k for k, r in records.items() if not r["status"].startswith("done")]

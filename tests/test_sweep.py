@@ -1,0 +1,131 @@
+"""`maxentdp sweep` end to end on a tiny grid: local processes (killed midway, rerun) and Ray."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from maxentdp.cli import main
+
+TINY = """
+steps = {steps}
+seeds = [0]
+preset = "paper"
+
+[options]
+actor_hidden = [32, 32]
+time_hidden = [16, 16]
+fourier_features = 8
+critic_hidden = [32, 32]
+rnd_hidden = [32]
+rnd_embed = 8
+batch_size = 16
+qne_candidates = 8
+logprob_samples = 3
+logprob_steps = 4
+diffusion_steps = 5
+start_steps = 50
+eval_every = 100
+eval_episodes = 2
+eval_candidates = 3
+log_every = 50
+checkpoint_every = 100
+
+[variants.vanilla]
+[variants.rnd]
+rnd = true
+
+[[grid]]
+envs = ["InvertedPendulum-v5"]
+variants = ["vanilla", "rnd"]
+{extra}
+"""
+CRASH = """
+[[grid]]
+envs = ["broken_envs:Crashing-v0"]
+variants = ["vanilla"]
+"""
+
+
+def experiment(tmp_path, steps=300, extra=""):
+    p = tmp_path / "tiny.toml"
+    p.write_text(TINY.format(steps=steps, extra=extra))
+    return str(p)
+
+
+def sweep_cmd(exp, runs, *more):
+    return [sys.executable, "-m", "maxentdp", "sweep", exp, "--runs-dir", str(runs), *more]
+
+
+def steps_logged(run_dir):
+    return [int(r["step"]) for r in csv.DictReader(open(run_dir / "metrics.csv"))]
+
+
+def test_local_sweep_killed_midway_resumes_retries_and_skips(tmp_path):
+    exp, runs = experiment(tmp_path, extra=CRASH), tmp_path / "runs"
+    base = runs / "tiny"
+    van, rnd = base / "InvertedPendulum-v5" / "vanilla" / "seed0", base / "InvertedPendulum-v5" / "rnd" / "seed0"
+    # 1. start the sweep and kill it (and its trials, like a lost machine) once a trial has a checkpoint
+    p = subprocess.Popen(sweep_cmd(exp, runs, "--parallel", "2", "--retries", "1"), start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while not (van / "checkpoints" / "step_000000100").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    assert (van / "checkpoints" / "step_000000100").exists()
+    assert not (van / "checkpoints" / "step_000000300").exists()
+    # 2. rerun the same command: the killed trials resume, the crashing one is retried once, then reported
+    r = subprocess.run(sweep_cmd(exp, runs, "--parallel", "2", "--retries", "1"), capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 1, r.stderr
+    assert "did not finish" in r.stderr and "broken_envs:Crashing-v0/vanilla/seed0" in r.stderr
+    status = json.loads((base / "sweep.json").read_text())["trials"]
+    crash = status["broken_envs:Crashing-v0/vanilla/seed0"]
+    assert crash["status"] == "failed" and crash["attempts"] == 2 and crash["exit"] == 1
+    assert status["InvertedPendulum-v5/vanilla/seed0"]["status"] == "done"
+    assert "simulated crash" in open(crash["log"]).read()
+    log = open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
+    assert "resumed from step 100" in log                     # not restarted from scratch
+    for rd in (van, rnd):
+        assert steps_logged(rd)[-1] == 300
+        logged = steps_logged(rd)                             # every step once, in order (eval rows repeat a step)
+        assert logged == sorted(logged) and sorted(set(logged)) == list(range(50, 301, 50))
+        assert json.loads((rd / "trial.json").read_text())["variant"] == rd.parent.name
+    assert "failed" in r.stdout and "done" in r.stdout       # the summary table
+    assert (base / "experiment.toml").read_text() == open(exp).read()
+    # 3. without the broken task everything is done: nothing runs, exit 0
+    r = subprocess.run(sweep_cmd(exp, runs, "--only", "InvertedPendulum-v5"), capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "2 already done, 0 to run" in r.stderr and "done (skipped)" in r.stdout
+
+
+def test_sweep_bad_input_is_one_paragraph(tmp_path, capsys):
+    assert main(["sweep", "nope"]) == 2
+    assert main(["sweep", experiment(tmp_path), "--parallel", "0", "--runs-dir", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "Unknown experiment 'nope'" in err and "--parallel=0" in err and "Traceback" not in err
+
+
+def test_ray_sweep_resumes_a_partial_trial(tmp_path):
+    pytest.importorskip("ray")
+    exp, runs = experiment(tmp_path, steps=200), tmp_path / "runs"
+    van = runs / "tiny" / "InvertedPendulum-v5" / "vanilla" / "seed0"
+    # a trial interrupted at step 100 (as if its node was lost after the first checkpoint)
+    r = subprocess.run(sweep_cmd(exp, runs, "--only", "*/vanilla", "--steps", "100"), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run(sweep_cmd(exp, runs, "--backend", "ray", "--cpus-per-trial", "1"), capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    status = json.loads((runs / "tiny" / "sweep.json").read_text())["trials"]
+    assert {k: v["status"] for k, v in status.items()} == {"InvertedPendulum-v5/vanilla/seed0": "done",
+                                                           "InvertedPendulum-v5/rnd/seed0": "done"}
+    assert "resumed from step 100" in open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
+    assert steps_logged(van)[-1] == 200
