@@ -129,3 +129,13 @@ def test_ray_sweep_resumes_a_partial_trial(tmp_path):
                                                            "InvertedPendulum-v5/rnd/seed0": "done"}
     assert "resumed from step 100" in open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
     assert steps_logged(van)[-1] == 200
+    # the report of this real sweep: one row per variant, the final evaluation of each run
+    assert main(["report", str(runs), "--out", str(tmp_path / "report")]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "report" / "table1.csv")))
+    assert [(r["task"], r["variant"], r["n"]) for r in rows] == [("InvertedPendulum-v5", "vanilla", "1"),
+                                                                 ("InvertedPendulum-v5", "rnd", "1")]
+    for r in rows:
+        rd = runs / "tiny" / "InvertedPendulum-v5" / r["variant"] / "seed0"
+        evals = [row["eval/return_mean"] for row in csv.DictReader(open(rd / "metrics.csv")) if row["eval/return_mean"]]
+        assert float(r["mean"]) == pytest.approx(float(evals[-1]))
+    assert (tmp_path / "report" / "fig1_learning_curves.png").stat().st_size > 1000
