@@ -180,7 +180,7 @@ class _Seat:
     logger: MetricsLogger | None = None
 
 
-def _plan(cfg, run_dir, resume, overrides, overwrite, seeds) -> tuple[list[Config], list[Path], Path | None]:
+def _plan(cfg, run_dir, resume, overrides, seeds) -> tuple[list[Config], list[Path], Path | None]:
     """Configurations and run directories of the seeds to train (one unless ``--seeds``)."""
     if resume:
         run_dir = Path(run_dir)
@@ -243,15 +243,15 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
     vmapped over the seeds. Everything is checked before any compilation. ``sync_timing`` waits for
     every update before timing it (benchmarks only): ``update_share`` is then exact.
     """
-    cfgs, dirs, parent = _plan(cfg, run_dir, resume, overrides, overwrite, seeds)
+    cfgs, dirs, parent = _plan(cfg, run_dir, resume, overrides, seeds)
     for c in cfgs:
         validate(c)
     if len({dataclasses.replace(c, seed=0) for c in cfgs}) > 1:
         raise RunDirError(f"The seed directories under {parent} have different configurations (resumed or "
                           f"edited apart); resume them one by one with `maxentdp train --resume {parent}/seed<k>`.")
+    seats = [_open_seat(c, d) for c, d in zip(cfgs, dirs)]  # a bad environment fails here, before any disk change
     if not resume:
         prepare_new_run_dir(parent if parent is not None else dirs[0], overwrite)
-    seats = [_open_seat(c, d) for c, d in zip(cfgs, dirs)]
     cfg, S = seats[0].cfg, len(seats)
     obs_dim, act_dim = envs.env_dims(seats[0].env)
     nbytes = predicted_nbytes(cfg.buffer_size, obs_dim, act_dim)
