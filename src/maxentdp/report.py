@@ -477,6 +477,11 @@ def _save(fig, out_dir: Path, name: str) -> list[Path]:
     return paths
 
 
+def _suptitle(fig, text: str, ncols: int) -> None:
+    """A figure title that fits: a one-column figure gets its parenthesis on a second line."""
+    fig.suptitle(text.replace(" (", "\n(", 1) if ncols == 1 else text, fontsize=12)
+
+
 def _tasks(groups) -> list[str]:
     return list(dict.fromkeys(t for t, _ in groups))
 
@@ -495,7 +500,7 @@ def figure_learning_curves(groups, out_dir: Path) -> list[Path]:
             if t == task:
                 _plot_group(ax, runs, EVAL_COL, variant_label(v), colors[v])
         _style(ax, task, "evaluation return")
-    fig.suptitle("Figure 1. Learning curves (mean ± sample std over seeds)", fontsize=12)
+    _suptitle(fig, "Figure 1. Learning curves (mean ± sample std over seeds)", min(3, len(tasks)))
     return _save(fig, out_dir, FIGURES[0])
 
 
@@ -521,7 +526,7 @@ def figure_ucb(groups, out_dir: Path) -> list[Path]:
             _style(bottom, f"{task}: UCB bonus", "UCB bonus λ·σ (explore/ucb_bonus)")
         else:
             _empty(bottom, f"{task}: UCB bonus", "no explore/ucb_bonus values logged")
-    fig.suptitle("Figure 2. Ensemble-Q UCB exploration (mean ± sample std over seeds)", fontsize=12)
+    _suptitle(fig, "Figure 2. Ensemble-Q UCB exploration (mean ± sample std over seeds)", len(tasks))
     return _save(fig, out_dir, FIGURES[1])
 
 
