@@ -11,6 +11,7 @@ import time
 import pytest
 
 from maxentdp.cli import main
+from maxentdp.sweep import reached_step
 
 TINY = """
 steps = {steps}
@@ -113,22 +114,34 @@ def test_sweep_bad_input_is_one_paragraph(tmp_path, capsys):
     assert "Unknown experiment 'nope'" in err and "--parallel=0" in err and "Traceback" not in err
 
 
-def test_ray_sweep_resumes_a_partial_trial(tmp_path):
+def test_ray_sweep_stopped_midway_resumes(tmp_path):
     pytest.importorskip("ray")
-    exp, runs = experiment(tmp_path, steps=200), tmp_path / "runs"
+    exp, runs = experiment(tmp_path, steps=1000), tmp_path / "runs"
     van = runs / "tiny" / "InvertedPendulum-v5" / "vanilla" / "seed0"
-    # a trial interrupted at step 100 (as if its node was lost after the first checkpoint)
-    r = subprocess.run(sweep_cmd(exp, runs, "--only", "*/vanilla", "--steps", "100"), capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    # 1. a Ray sweep stopped with SIGTERM once a trial has its first checkpoint: the running Ray tasks are
+    #    cancelled, their trials checkpoint at the current step and stop, the sweep exits 130
+    err = open(tmp_path / "sweep1.err", "w")
+    p = subprocess.Popen(sweep_cmd(exp, runs, "--backend", "ray", "--cpus-per-trial", "1"), start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=err)
+    deadline = time.time() + 300
+    while not (van / "checkpoints" / "step_000000100").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=300) == 130, open(tmp_path / "sweep1.err").read()
+    status = json.loads((runs / "tiny" / "sweep.json").read_text())["trials"]
+    assert status["InvertedPendulum-v5/vanilla/seed0"]["status"] == "interrupted"
+    stopped_at = reached_step(van)
+    assert 100 <= stopped_at < 1000
+    # 2. rerun: the stopped trials resume from their checkpoints and finish
     r = subprocess.run(sweep_cmd(exp, runs, "--backend", "ray", "--cpus-per-trial", "1"), capture_output=True,
                        text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     status = json.loads((runs / "tiny" / "sweep.json").read_text())["trials"]
     assert {k: v["status"] for k, v in status.items()} == {"InvertedPendulum-v5/vanilla/seed0": "done",
                                                            "InvertedPendulum-v5/rnd/seed0": "done"}
-    assert "resumed from step 100" in open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
-    assert steps_logged(van)[-1] == 200
+    log = open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
+    assert "stopped by signal" in log and f"resumed from step {stopped_at}" in log
+    assert steps_logged(van)[-1] == 1000
     # the report of this real sweep: one row per variant, the final evaluation of each run
     assert main(["report", str(runs), "--out", str(tmp_path / "report")]) == 0
     rows = list(csv.DictReader(open(tmp_path / "report" / "table1.csv")))

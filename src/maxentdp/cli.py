@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import signal
 import sys
 import textwrap
 import typing
@@ -268,10 +267,7 @@ def _sweep(args) -> int:
             print(f"{t.key:40s} {state:18s} {' '.join(sweep.trial_command(t, rd, python='python'))}")
         return 0
 
-    def on_term(signum, frame):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_term)
+    sweep.stop_on_sigterm()
     records = sweep.run_sweep(exp, Path(args.runs_dir), backend=args.backend, parallel=args.parallel,
                               retries=args.retries, address=args.address, cpus=args.cpus_per_trial,
                               gpus=args.gpus_per_trial)

@@ -16,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -52,7 +53,11 @@ def run_trial_process(cmd: list[str], log_path: str, procs: set | None = None) -
         if procs is not None:
             procs.add(proc)
         try:
-            return proc.wait()
+            while True:  # wake up every second, so that a cancellation (Ray raises it in Python) gets through
+                try:
+                    return proc.wait(timeout=1.0)
+                except subprocess.TimeoutExpired:
+                    pass
         except BaseException:  # this process is stopping (Ray cancelled the task): stop the trial cleanly
             stop_process(proc)
             raise
@@ -69,6 +74,15 @@ def stop_process(proc: subprocess.Popen, timeout: float = 120.0) -> None:
             proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def stop_on_sigterm() -> None:
+    """SIGTERM stops the sweep like Ctrl-C: running trials checkpoint and stop, the status is saved."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
 
 
 def _ray_trial(trial: Trial, run_dir: str, log: str) -> int:
@@ -128,6 +142,7 @@ class RayBackend:
             else:  # a local Ray instance on this machine
                 ray.init(include_dashboard=False, log_to_driver=False)
         self._task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=0)(_ray_trial)
+        stop_on_sigterm()  # ray.init replaces the SIGTERM handler with one that aborts the driver
         self.capacity = None  # Ray queues the tasks; its resources decide how many run at once
         self.refs = {}
 
