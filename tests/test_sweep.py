@@ -152,3 +152,36 @@ def test_ray_sweep_stopped_midway_resumes(tmp_path):
         evals = [row["eval/return_mean"] for row in csv.DictReader(open(rd / "metrics.csv")) if row["eval/return_mean"]]
         assert float(r["mean"]) == pytest.approx(float(evals[-1]))
     assert (tmp_path / "report" / "fig1_learning_curves.png").stat().st_size > 1000
+
+
+def test_vectorized_seeds_sweep_and_group_resume(tmp_path):
+    exp, runs = experiment(tmp_path, steps=200), tmp_path / "runs"
+    group = runs / "tiny" / "InvertedPendulum-v5" / "vanilla"
+    common = ["--only", "*/vanilla", "--seeds", "0,1", "--vectorize-seeds"]
+    r = subprocess.run(sweep_cmd(exp, runs, *common, "--steps", "100"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((group / "seeds.json").read_text())["seeds"] == [0, 1]
+    # extending the budget resumes the group as a whole: one process for both seeds
+    r = subprocess.run(sweep_cmd(exp, runs, *common), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    status = json.loads((runs / "tiny" / "sweep.json").read_text())["trials"]
+    assert [status[f"InvertedPendulum-v5/vanilla/seed{s}"]["status"] for s in (0, 1)] == ["done", "done"]
+    log = open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
+    assert log.count("--seeds 0,1") == 1 and log.count(f"--resume {group}") == 1
+    assert log.count("resumed from step 100") == 2
+    for s in (0, 1):
+        assert steps_logged(group / f"seed{s}")[-1] == 200
+        assert json.loads((group / f"seed{s}" / "trial.json").read_text())["seed"] == s
+    assert steps_logged(group / "seed0") == steps_logged(group / "seed1")
+
+
+def test_list_show_and_dry_run(tmp_path, capsys):
+    assert main(["sweep", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "seed-table1" in out and "150 trials" in out and "quick" in out
+    assert main(["sweep", "--show", "seed-table1"]) == 0
+    assert "[[grid]]" in capsys.readouterr().out
+    assert main(["sweep", experiment(tmp_path), "--dry-run", "--runs-dir", str(tmp_path / "r")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and all(" new " in ln and "maxentdp train" in ln for ln in lines)
+    assert "--rnd" in lines[1] and not (tmp_path / "r").exists()   # a dry run writes nothing

@@ -142,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--gpus-per-trial", type=float, default=0.0, help="ray backend: GPUs each trial reserves")
     sw.add_argument("--retries", type=int, default=2, help="retries of a failing trial before it is reported "
                                                           "failed (default 2)")
+    sw.add_argument("--vectorize-seeds", action="store_true",
+                    help="run the seeds of each task-variant as one `train --seeds` process (one vmapped update; "
+                         "the same run directories): fewer processes, and faster on a GPU")
     sw.add_argument("--seeds", type=_ints, default=None, metavar="INTS", help="override the experiment's seeds")
     sw.add_argument("--steps", type=int, default=None, help="override the experiment's step budget")
     sw.add_argument("--preset", choices=sorted(PRESETS), default=None, help="override the experiment's preset")
@@ -264,13 +267,13 @@ def _sweep(args) -> int:
             rd = t.run_dir(exp_dir)
             done = sweep.reached_step(rd)
             state = "done" if done >= t.config.steps else f"resume from {done}" if done else "new"
-            print(f"{t.key:40s} {state:18s} {' '.join(sweep.trial_command(t, rd, python='python'))}")
+            print(f"{t.key:40s} {state:18s} maxentdp {' '.join(sweep.trial_command(t, rd))}")
         return 0
 
     sweep.stop_on_sigterm()
     records = sweep.run_sweep(exp, Path(args.runs_dir), backend=args.backend, parallel=args.parallel,
                               retries=args.retries, address=args.address, cpus=args.cpus_per_trial,
-                              gpus=args.gpus_per_trial)
+                              gpus=args.gpus_per_trial, vectorize=args.vectorize_seeds)
     print(sweep.summary_table(records))
     bad = sweep.failed(records)
     if bad:

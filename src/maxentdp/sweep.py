@@ -34,17 +34,44 @@ def reached_step(run_dir: Path) -> int:
     return int(found[-1].name.split("_")[-1]) if found else 0
 
 
-def trial_command(trial: Trial, run_dir: Path, python: str | None = None) -> list[str]:
-    """The `maxentdp train` command of a trial: a new run, or a resume when a checkpoint exists."""
-    base = [python or sys.executable, "-m", "maxentdp", "train"]
+def trial_command(trial: Trial, run_dir: Path) -> list[str]:
+    """`maxentdp train` arguments of a trial: a new run, or a resume when a checkpoint exists."""
     if reached_step(run_dir) > 0:
-        return base + ["--resume", str(run_dir), "--steps", str(trial.config.steps), "--no-progress"]
+        return ["train", "--resume", str(run_dir), "--steps", str(trial.config.steps), "--no-progress"]
     # a directory without any checkpoint holds nothing worth keeping but is moved aside, not deleted
-    return base + train_args(trial.config) + ["--run-dir", str(run_dir), "--overwrite", "--no-progress"]
+    return ["train", *train_args(trial.config), "--run-dir", str(run_dir), "--overwrite", "--no-progress"]
 
 
-def run_trial_process(cmd: list[str], log_path: str, procs: set | None = None) -> int:
-    """Run one trial's command, appending its output to ``log_path``; returns the exit status."""
+def group_command(trials: list[Trial], group_dir: Path) -> list[str] | None:
+    """`maxentdp train --seeds` arguments for all seeds of one task-variant (``--vectorize-seeds``).
+
+    A fresh group starts with ``--seeds``; a group written by an earlier ``--seeds`` run with a checkpoint
+    in every seed resumes as a whole; anything else (seeds run or resumed apart) returns None: the seeds
+    then run as separate trials, each of which is an ordinary run directory.
+    """
+    from .train import SEED_GROUP_MARKER, seed_group
+    seeds = [t.seed for t in trials]
+    steps = trials[0].config.steps
+    dirs = [t.run_dir(group_dir.parent.parent) for t in trials]
+    if (group_dir / SEED_GROUP_MARKER).is_file():
+        try:
+            same = seed_group(group_dir) == seeds
+        except Exception:
+            same = False
+        if same and all(reached_step(d) > 0 for d in dirs):
+            return ["train", "--resume", str(group_dir), "--steps", str(steps), "--no-progress"]
+        return None
+    if group_dir.exists() and any(group_dir.iterdir()):
+        return None
+    args = train_args(trials[0].config)
+    i = args.index("--seed")
+    return ["train", *args[:i], *args[i + 2:], "--seeds", ",".join(map(str, seeds)), "--run-dir", str(group_dir),
+            "--no-progress"]
+
+
+def run_trial_process(args: list[str], log_path: str, procs: set | None = None) -> int:
+    """Run ``python -m maxentdp ARGS`` (this machine's python), output appended to ``log_path``; exit status."""
+    cmd = [sys.executable, "-m", "maxentdp", *args]
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
@@ -85,9 +112,9 @@ def stop_on_sigterm() -> None:
         signal.signal(signal.SIGTERM, handler)
 
 
-def _ray_trial(trial: Trial, run_dir: str, log: str) -> int:
+def _ray_trial(args: list[str], log: str) -> int:
     """A Ray task: on the worker, with its own python; the runs dir must be on a shared file system."""
-    return run_trial_process(trial_command(trial, Path(run_dir)), log)
+    return run_trial_process(args, log)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -101,9 +128,9 @@ class LocalBackend:
         self.futures = {}
         self.procs = set()
 
-    def submit(self, trial: Trial, run_dir: Path, log: Path):
-        fut = self.pool.submit(run_trial_process, trial_command(trial, run_dir), str(log), self.procs)
-        self.futures[fut] = trial
+    def submit(self, args: list[str], log: Path):
+        fut = self.pool.submit(run_trial_process, args, str(log), self.procs)
+        self.futures[fut] = args
         return fut
 
     def wait(self):
@@ -146,9 +173,9 @@ class RayBackend:
         self.capacity = None  # Ray queues the tasks; its resources decide how many run at once
         self.refs = {}
 
-    def submit(self, trial: Trial, run_dir: Path, log: Path):
-        ref = self._task.remote(trial, str(run_dir), str(log))
-        self.refs[ref] = trial
+    def submit(self, args: list[str], log: Path):
+        ref = self._task.remote(args, str(log))
+        self.refs[ref] = args
         return ref
 
     def wait(self):
@@ -201,9 +228,19 @@ def _save_experiment_copy(exp: Experiment, exp_dir: Path) -> None:
         dst.write_text(text)
 
 
+def _log_path(exp_dir: Path, t: Trial, group: bool = False) -> Path:
+    name = f"{t.env.replace('/', '_')}.{t.variant}.{'seeds' if group else f'seed{t.seed}'}.log"
+    return exp_dir / "logs" / name
+
+
 def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel: int = 1, retries: int = 2,
-              address: str | None = None, cpus: float = 1.0, gpus: float = 0.0, quiet: bool = False) -> dict:
-    """Run every unfinished trial; returns {trial key: record}. Records are also kept in sweep.json."""
+              address: str | None = None, cpus: float = 1.0, gpus: float = 0.0, vectorize: bool = False,
+              quiet: bool = False) -> dict:
+    """Run every unfinished trial; returns {trial key: record}. Records are also kept in sweep.json.
+
+    With ``vectorize`` the seeds of each task-variant run as one ``train --seeds`` process (one vmapped
+    update; the same run directories), where their state allows (see :func:`group_command`).
+    """
     if parallel < 1 or retries < 0 or cpus < 0 or gpus < 0:
         raise ConfigError(f"Invalid sweep resources (--parallel={parallel}, --retries={retries}, --cpus-per-trial="
                           f"{cpus}, --gpus-per-trial={gpus}): use --parallel >= 1 and non-negative others.")
@@ -216,8 +253,7 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
     for t in exp.trials:
         rd = t.run_dir(exp_dir)
         rec = {"env": t.env, "variant": t.variant, "seed": t.seed, "steps": t.config.steps, "run_dir": str(rd),
-               "log": str(exp_dir / "logs" / f"{t.env.replace('/', '_')}.{t.variant}.seed{t.seed}.log"),
-               "attempts": 0, "status": "pending", "exit": None}
+               "log": str(_log_path(exp_dir, t)), "attempts": 0, "status": "pending", "exit": None}
         if reached_step(rd) >= t.config.steps and (rd / "config.json").exists():
             rec["status"] = "done (skipped)"
             rec["final_eval"] = final_eval(rd)
@@ -229,53 +265,80 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
         _write_json(status_path, {"experiment": exp.name, "file": str(exp.path), "updated": time.strftime("%F %T"),
                                   "trials": records})
 
+    # units of work: one trial each, or (vectorize) the unfinished seeds of one task-variant together
+    queue = [[t] for t in todo]
+    if vectorize:
+        groups = {}
+        for t in todo:
+            groups.setdefault((t.env, t.variant), []).append(t)
+        queue = list(groups.values())
     save_status()
     if not quiet:
         print(f"sweep {exp.name}: {len(exp.trials)} trials, {len(exp.trials) - len(todo)} already done, "
-              f"{len(todo)} to run ({backend}{f', {parallel} at a time' if backend == 'local' else ''}); "
-              f"logs in {exp_dir / 'logs'}", file=sys.stderr)
+              f"{len(todo)} to run ({backend}{f', {parallel} at a time' if backend == 'local' else ''}"
+              f"{', seeds vectorised' if vectorize else ''}); logs in {exp_dir / 'logs'}", file=sys.stderr)
     if not todo:
         return records
     be = LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus)
-    queue = list(todo)
     running = {}
     started = {}
+
+    def submit(unit):
+        args, log = None, _log_path(exp_dir, unit[0])
+        if len(unit) > 1:
+            args = group_command(unit, unit[0].run_dir(exp_dir).parent)
+            if args is None:  # seeds in different states: run them apart
+                queue.extend([t] for t in unit)
+                return
+            log = _log_path(exp_dir, unit[0], group=True)
+        else:
+            args = trial_command(unit[0], unit[0].run_dir(exp_dir))
+        for t in unit:
+            rec = records[t.key]
+            rec["attempts"] += 1
+            rec["status"] = "running"
+            rec["log"] = str(log)
+            started[t.key] = time.time()
+        running[be.submit(args, log)] = unit
+
     try:
         while queue or running:
             while queue and (be.capacity is None or len(running) < be.capacity):
-                t = queue.pop(0)
-                rec = records[t.key]
-                rec["attempts"] += 1
-                rec["status"] = "running"
-                started[t.key] = time.time()
-                running[be.submit(t, Path(rec["run_dir"]), Path(rec["log"]))] = t
+                submit(queue.pop(0))
             save_status()
+            if not running:
+                continue
             for handle, rc in be.wait():
-                t = running.pop(handle)
-                rec = records[t.key]
-                rec["exit"] = rc
-                rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.time() - started[t.key], 1)
-                rd = Path(rec["run_dir"])
-                if rd.is_dir():
-                    _write_json(rd / "trial.json", {"experiment": exp.name, "env": t.env, "variant": t.variant,
-                                                    "seed": t.seed, "steps": t.config.steps})
-                if rc == 0 and reached_step(rd) >= t.config.steps:
-                    rec["status"] = "done"
-                    rec["final_eval"] = final_eval(rd)
-                elif rc == EXIT_CONFIG:
-                    rec["status"] = "config error"
-                elif rec["attempts"] <= retries:
-                    rec["status"] = "retrying"
-                    queue.append(t)
-                else:
-                    rec["status"] = "failed"
-                if not quiet:
-                    print(f"[{sum(r['status'].startswith('done') for r in records.values())}/{len(records)}] "
-                          f"{t.key}: {rec['status']} (exit {rc}, attempt {rec['attempts']})", file=sys.stderr)
+                unit = running.pop(handle)
+                retry = []
+                for t in unit:
+                    rec = records[t.key]
+                    rec["exit"] = rc
+                    rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.time() - started[t.key], 1)
+                    rd = Path(rec["run_dir"])
+                    if rd.is_dir():
+                        _write_json(rd / "trial.json", {"experiment": exp.name, "env": t.env, "variant": t.variant,
+                                                        "seed": t.seed, "steps": t.config.steps})
+                    if rc == 0 and reached_step(rd) >= t.config.steps:
+                        rec["status"] = "done"
+                        rec["final_eval"] = final_eval(rd)
+                    elif rc == EXIT_CONFIG:
+                        rec["status"] = "config error"
+                    elif rec["attempts"] <= retries:
+                        rec["status"] = "retrying"
+                        retry.append(t)
+                    else:
+                        rec["status"] = "failed"
+                    if not quiet:
+                        print(f"[{sum(r['status'].startswith('done') for r in records.values())}/{len(records)}] "
+                              f"{t.key}: {rec['status']} (exit {rc}, attempt {rec['attempts']})", file=sys.stderr)
+                if retry:
+                    queue.append(retry)
                 save_status()
     except KeyboardInterrupt:
-        for t in running.values():
-            records[t.key]["status"] = "interrupted"
+        for unit in running.values():
+            for t in unit:
+                records[t.key]["status"] = "interrupted"
         save_status()
         raise
     finally:
