@@ -144,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                           "failed (default 2)")
     sw.add_argument("--vectorize-seeds", action="store_true",
                     help="run the seeds of each task-variant as one `train --seeds` process (one vmapped update; "
-                         "the same run directories): fewer processes, and faster on a GPU")
+                         "the same run directories): fewer processes and compilations; meant for GPUs, not faster on a CPU")
     sw.add_argument("--seeds", type=_ints, default=None, metavar="INTS", help="override the experiment's seeds")
     sw.add_argument("--steps", type=int, default=None, help="override the experiment's step budget")
     sw.add_argument("--preset", choices=sorted(PRESETS), default=None, help="override the experiment's preset")

@@ -4,7 +4,8 @@ Each trial is one ordinary run directory ``RUNS_DIR/<experiment>/<env>/<variant>
 trial whose newest checkpoint reached its step budget is skipped; one with a checkpoint is
 resumed; one that fails is retried (resuming) up to ``retries`` times; a configuration error
 (exit status 2) is not retried. The sweep's own state is only what is on disk, so rerunning the
-same command after a crash, a Ctrl-C or a lost node continues where it stopped.
+same command after a crash, a Ctrl-C or a lost node continues where it stopped. With
+``vectorize`` the seeds of a task-variant share one ``train --seeds`` process (same directories).
 """
 
 from __future__ import annotations
@@ -21,11 +22,10 @@ import time
 from pathlib import Path
 
 from . import checkpoint as ckpt
-from .errors import ConfigError
+from .errors import ConfigError, RunDirError
 from .experiments import Experiment, Trial, train_args
 
 EXIT_CONFIG = 2          # `maxentdp train` exit status for a user/configuration error (never retried)
-EXIT_INTERRUPTED = 130   # stopped by a signal after writing a checkpoint
 
 
 def reached_step(run_dir: Path) -> int:
@@ -56,7 +56,7 @@ def group_command(trials: list[Trial], group_dir: Path) -> list[str] | None:
     if (group_dir / SEED_GROUP_MARKER).is_file():
         try:
             same = seed_group(group_dir) == seeds
-        except Exception:
+        except RunDirError:  # an unreadable seeds.json: run the seeds apart
             same = False
         if same and all(reached_step(d) > 0 for d in dirs):
             return ["train", "--resume", str(group_dir), "--steps", str(steps), "--no-progress"]
