@@ -34,6 +34,17 @@ def test_seed_table1_is_the_seed_grid():
         assert c.batch_size == paper.batch_size and c.qne_candidates == paper.qne_candidates
 
 
+def test_sac_baseline_and_every_shipped_file_loads():
+    assert set(experiments.shipped()) == {"seed-table1", "quick", "sac-baseline"}
+    exp = experiments.load("sac-baseline")
+    assert len(exp.trials) == 6 * 3 * 5
+    sac = [t for t in exp.trials if t.variant == "sac-vanilla"]
+    assert len(sac) == 30 and all(t.config.algo == "sac" for t in sac)
+    assert all(t.config.algo == "maxentdp" for t in exp.trials if t.variant != "sac-vanilla")
+    for name in experiments.shipped():
+        assert experiments.load(name).description
+
+
 def test_overrides_and_only():
     exp = experiments.load("seed-table1", seeds=[7], steps=3000, preset="fast", only=["Swimmer-v5/ucb-*", "Ant-v5"])
     assert {(t.env, t.variant) for t in exp.trials} == (
