@@ -88,6 +88,12 @@ def list_checkpoints(ckpt_root: Path) -> list[Path]:
     return sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith(PREFIX))
 
 
+def latest_step(ckpt_root: Path) -> int:
+    """Step of the newest checkpoint directory (0 when none), from its name; its files are not checked."""
+    found = list_checkpoints(ckpt_root)
+    return int(found[-1].name[len(PREFIX):]) if found else 0
+
+
 def read_meta(path: Path) -> dict:
     meta = json.loads((Path(path) / "meta.json").read_text())
     fv = meta.get("format_version")

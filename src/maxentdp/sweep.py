@@ -11,7 +11,6 @@ same command after a crash, a Ctrl-C or a lost node continues where it stopped. 
 from __future__ import annotations
 
 import concurrent.futures as cf
-import csv
 import json
 import os
 import signal
@@ -24,14 +23,14 @@ from pathlib import Path
 from . import checkpoint as ckpt
 from .errors import ConfigError, RunDirError
 from .experiments import Experiment, Trial, train_args
+from .report import EVAL_COL, METRICS_FILE, read_metrics
 
 EXIT_CONFIG = 2          # `maxentdp train` exit status for a user/configuration error (never retried)
 
 
 def reached_step(run_dir: Path) -> int:
     """Step of the newest checkpoint of a run directory (0 when none)."""
-    found = ckpt.list_checkpoints(Path(run_dir) / "checkpoints")
-    return int(found[-1].name.split("_")[-1]) if found else 0
+    return ckpt.latest_step(Path(run_dir) / "checkpoints")
 
 
 def trial_command(trial: Trial, run_dir: Path) -> list[str]:
@@ -203,11 +202,10 @@ class RayBackend:
 def final_eval(run_dir: Path) -> float:
     """The last evaluation return in a run's metrics.csv (nan when none)."""
     try:
-        with open(Path(run_dir) / "metrics.csv", newline="") as f:
-            vals = [r["eval/return_mean"] for r in csv.DictReader(f) if r.get("eval/return_mean")]
-        return float(vals[-1]) if vals else float("nan")
+        vals = read_metrics(Path(run_dir) / METRICS_FILE)[EVAL_COL][1]
     except (OSError, ValueError, KeyError):
         return float("nan")
+    return float(vals[-1]) if len(vals) else float("nan")
 
 
 def _write_json(path: Path, obj) -> None:
