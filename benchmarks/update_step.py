@@ -5,7 +5,9 @@
 
 ``ratio = update_ms / matmul_ms`` where ``matmul_ms`` is the median time, in the same process, of a
 jitted float32 (128000 x 256) @ (256 x 256) product: the reference that makes numbers from noisy,
-shared machines comparable. With ``--json`` the last line of output is one JSON object per env
+shared machines comparable. The reference is timed in rounds interleaved with the updates (a few
+products, then a few updates, and so on), so that both see the same spells of noise from other
+tenants of the machine. With ``--json`` the last line of output is one JSON object per env
 (a list when ``--env all``).
 """
 
@@ -27,17 +29,30 @@ from maxentdp.config import make_config
 SEED_ENVS = ["HalfCheetah-v5", "Swimmer-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5"]
 
 
+class MatmulReference:
+    """The jitted float32 (128000 x 256) @ (256 x 256) product; ``time(n)`` records n timings (ms)."""
+
+    def __init__(self):
+        self.a = jax.random.normal(jax.random.PRNGKey(0), (128000, 256), jnp.float32)
+        self.b = jax.random.normal(jax.random.PRNGKey(1), (256, 256), jnp.float32)
+        self.f = jax.jit(lambda x, y: x @ y)
+        self.f(self.a, self.b).block_until_ready()
+        self.times: list[float] = []
+
+    def time(self, n: int) -> None:
+        for _ in range(n):
+            t = time.perf_counter()
+            self.f(self.a, self.b).block_until_ready()
+            self.times.append(1e3 * (time.perf_counter() - t))
+
+    def median(self) -> float:
+        return statistics.median(self.times)
+
+
 def matmul_ms(reps: int = 7) -> float:
-    a = jax.random.normal(jax.random.PRNGKey(0), (128000, 256), jnp.float32)
-    b = jax.random.normal(jax.random.PRNGKey(1), (256, 256), jnp.float32)
-    f = jax.jit(lambda x, y: x @ y)
-    f(a, b).block_until_ready()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        f(a, b).block_until_ready()
-        ts.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(ts)
+    ref = MatmulReference()
+    ref.time(reps)
+    return ref.median()
 
 
 def random_batch(rng, B, od, ad):
@@ -48,7 +63,8 @@ def random_batch(rng, B, od, ad):
             "terminated": np.zeros(B, np.float32)}
 
 
-def bench_env(env_id: str, preset: str, updates: int, overrides: dict) -> dict:
+def bench_env(env_id: str, preset: str, updates: int, overrides: dict, rounds_of: int = 4) -> dict:
+    """Time ``updates`` updates after the compiling one, with 3 reference products before every ``rounds_of``."""
     cfg = make_config(preset, env=env_id, **overrides).resolved()
     env = envs.make_env(env_id)
     od, ad = envs.env_dims(env)
@@ -61,12 +77,16 @@ def bench_env(env_id: str, preset: str, updates: int, overrides: dict) -> dict:
     state, m = agent.update(state, batches[0])
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t
+    ref = MatmulReference()
     ts = []
     for i in range(updates):
+        if i % rounds_of == 0:
+            ref.time(3)
         t = time.perf_counter()
         state, m = agent.update(state, batches[i % 4])
         jax.block_until_ready(m)
         ts.append(time.perf_counter() - t)
+    ref.time(3)
     obs = jnp.zeros(od, jnp.float32)
     state, a, _ = agent.act(state, obs)
     np.asarray(a)
@@ -76,14 +96,14 @@ def bench_env(env_id: str, preset: str, updates: int, overrides: dict) -> dict:
         state, a, _ = agent.act(state, obs)
         np.asarray(a)
         acts.append(time.perf_counter() - t)
-    mm = matmul_ms()
+    mm = ref.median()
     upd = 1e3 * statistics.median(ts)
     return {"env": env_id, "preset": preset, "device": str(jax.devices()[0].device_kind),
             "platform": jax.devices()[0].platform, "jax_version": jax.__version__, "obs_dim": od, "act_dim": ad,
             "batch_size": cfg.batch_size, "K": cfg.qne_candidates, "N": cfg.logprob_samples,
             "T_logprob": cfg.logprob_steps, "compile_s": round(compile_s, 3), "update_ms": round(upd, 3),
             "update_ms_min": round(1e3 * min(ts), 3), "act_ms": round(1e3 * statistics.median(acts), 3),
-            "matmul_ms": round(mm, 3), "ratio": round(upd / mm, 3), "updates": updates,
+            "matmul_ms": round(mm, 3), "matmul_ms_min": round(min(ref.times), 3), "ratio": round(upd / mm, 3), "updates": updates,
             "recompiled": agent.trace_count != 1}
 
 

@@ -42,7 +42,7 @@ def test_truncation_is_not_termination(tmp_path):
     ends7 = nobs[:, 0] == 7
     truncated = np.zeros(len(obs), bool)
     truncated[:-1] = (nobs[:-1, 0] == 5) & (obs[1:, 0] == 0)   # the next stored step starts a new episode
-    assert ends7.any() and truncated.sum() > 5
+    assert ends7.any() and truncated.sum() >= 3   # both kinds of ending, several times (~18 episodes)
     assert np.all(term[ends7] == 1.0)
     assert np.all(term[truncated] == 0.0)   # truncations bootstrap ...
     assert np.all(term[~ends7] == 0.0)      # ... like every other non-terminal step

@@ -1,7 +1,9 @@
 """The diffusion mathematics, as pure functions (SPEC §1, §3, §4; seed §3).
 
 Nothing here knows about networks: a noise predictor is passed in as a function, so the same
-code serves the real policy, the factored fast path and the closed-form test predictors.
+code serves the real policy, the factored fast path and the closed-form test predictors. Noise
+is drawn with :mod:`maxentdp.rng` (``jax.random``'s distributions on the cheaper classic Threefry
+stream).
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ import math
 
 import jax
 import jax.numpy as jnp
+
+from maxentdp import rng
 
 T_MIN = 1e-3
 T_END = 0.9946
@@ -45,8 +49,8 @@ def ddpm_sample(eps_fn, key, shape, T: int):
     """
     ab_prev, ab = sampler_grid(T)
     k0, kz = jax.random.split(key)
-    x = jax.random.normal(k0, shape)
-    zs = jax.random.normal(kz, (T, *shape))
+    x = rng.normal(k0, shape)
+    zs = rng.normal(kz, (T, *shape))
 
     def step(x, i):
         a, ap = ab[i], ab_prev[i]
@@ -105,7 +109,7 @@ def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper"):
     """
     d = a.shape[-1]
     ab, w = logprob_grid(T, rule)
-    eps = jax.random.normal(key, (*a.shape[:-1], T, N, d))
+    eps = rng.normal(key, (*a.shape[:-1], T, N, d))
     sab = jnp.sqrt(ab)[:, None, None]
     s1ab = jnp.sqrt(1 - ab)[:, None, None]
     a_t = sab * a[..., None, None, :] + s1ab * eps                      # (..., T, N, d)
@@ -122,9 +126,9 @@ def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper"):
 def noise_actions(key, a):
     """Step 1 of QNE: t ~ U(1e-3, T_end), a_t = sqrt(ab) a + sqrt(1 - ab) eps. Returns (a_t, ab, eps)."""
     kt, ke = jax.random.split(key)
-    t = jax.random.uniform(kt, (*a.shape[:-1], 1), minval=T_MIN, maxval=T_END)
+    t = rng.uniform(kt, (*a.shape[:-1], 1), T_MIN, T_END)
     ab = alpha_bar(t)
-    eps = jax.random.normal(ke, a.shape)
+    eps = rng.normal(ke, a.shape)
     return jnp.sqrt(ab) * a + jnp.sqrt(1 - ab) * eps, ab, eps
 
 
@@ -141,9 +145,9 @@ def qne_candidates(key, a_t, ab, K: int):
     hi = (sab - x) / s1ab
     shape = (*a_t.shape[:-1], K, a_t.shape[-1])
     k1, k2 = jax.random.split(key)
-    lo_b, hi_b = jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape)
-    eps_k = jax.random.truncated_normal(k1, lo_b, hi_b, shape)
-    fallback = jnp.clip(jax.random.normal(k2, shape), lo_b, hi_b)
+    # Bounds go in unbroadcast, (..., 1, d): the error functions run once per state, not per candidate.
+    eps_k = rng.truncated_normal(k1, lo, hi, shape)
+    fallback = jnp.clip(rng.normal(k2, shape), lo, hi)
     eps_k = jnp.where(jnp.isfinite(eps_k), eps_k, fallback)
     a0 = jnp.clip((x + s1ab * eps_k) / sab, -1.0, 1.0)
     return eps_k, a0
