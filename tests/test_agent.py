@@ -228,6 +228,29 @@ def test_chunked_logprob_equals_the_unchunked_reference():
     np.testing.assert_allclose(fast, ref, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.parametrize("extra", [{}, {"critics": 5, "critic_subset": 2, "ucb_coef": 0.1, "auto_alpha": True}])
+def test_blocked_and_flat_layouts_make_the_same_update(extra):
+    # The CPU layout (log-probability per grid step, QNE in blocks of candidates, critics one after the
+    # other) against the accelerator layout (one batch each, critics vmapped): same state, batch and key.
+    c = tiny(qne_candidates=1024, logprob_samples=4, logprob_steps=5, batch_size=16, **extra)
+    blocked, flat = Agent(c, OBS, ACT, layout="blocked"), Agent(c, OBS, ACT, layout="flat")
+    assert blocked.qne_chunk(16, 1024) == 8 and flat.qne_chunk(16, 1024) == 16   # two blocks of 8 states
+    assert blocked.loop_critics and blocked.chunk_logprob and not (flat.loop_critics or flat.chunk_logprob)
+    st = blocked.init(jax.random.PRNGKey(0))
+    b = batch(3)
+    s1, m1 = jax.jit(blocked._update)(st, b)
+    s2, m2 = jax.jit(flat._update)(st, b)
+    for k in m1:
+        np.testing.assert_allclose(m1[k], m2[k], rtol=2e-5, atol=2e-5, err_msg=k)
+    for x, y in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
+        np.testing.assert_allclose(x, y, rtol=2e-5, atol=2e-6)
+
+
+def test_unknown_layout_is_refused():
+    with pytest.raises(ValueError, match="layout"):
+        Agent(tiny(), OBS, ACT, layout="sideways")
+
+
 def test_fast_sampler_equals_the_reference_network():
     ag = Agent(tiny(), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))

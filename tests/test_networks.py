@@ -52,6 +52,9 @@ def test_critic_ensemble_factored_equals_reference_and_members_differ():
     fast = nets.critic_head(p, h, act)
     assert ref.shape == (5, 8, 10)
     np.testing.assert_allclose(fast, ref, rtol=1e-5, atol=1e-5)
+    # The members one after the other (the CPU layout): the same numbers as the vmapped members.
+    np.testing.assert_array_equal(jax.jit(nets.critic_head, static_argnums=3)(p, h, act, True),
+                                  jax.jit(nets.critic_head, static_argnums=3)(p, h, act, False))
     np.testing.assert_allclose(nets.critic_apply_factored(p, obs, act[:, 0]), ref[:, :, 0], rtol=1e-5, atol=1e-5)
     assert float(jnp.std(ref, axis=0).mean()) > 1e-3  # independently initialised members
 

@@ -95,7 +95,18 @@ class AgentState:
 class Agent:
     """Static description of the agent; its methods are pure functions of :class:`AgentState`."""
 
-    def __init__(self, cfg: Config, obs_dim: int, act_dim: int):
+    def __init__(self, cfg: Config, obs_dim: int, act_dim: int, layout: str = "auto"):
+        """``layout`` picks how the hot paths are laid out, never what they compute (tests check both):
+        ``"blocked"`` evaluates the log-probability one grid step at a time and QNE in blocks of ~8k
+        candidate rows (activations stay in cache) and applies the critics one after the other;
+        ``"flat"`` evaluates each as one big batch with the critics vmapped; ``"auto"`` is ``blocked``
+        on a CPU, where it was measured faster, and ``flat`` on accelerators, which want big batches
+        (not yet measured: ``benchmarks/update_step.py --layout`` compares them)."""
+        if layout not in ("auto", "blocked", "flat"):
+            raise ValueError(f"layout must be 'auto', 'blocked' or 'flat', not {layout!r}")
+        if layout == "auto":
+            layout = "blocked" if jax.default_backend() == "cpu" else "flat"
+        self.layout = layout
         self.cfg = cfg.resolved()
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         c = self.cfg
@@ -107,8 +118,7 @@ class Agent:
         ref = paper_temperature(c.env)
         self.alpha_ref = float(ref if ref is not None else c.temperature)
         self.trace_count = 0
-        self.chunk_logprob = True
-        self.chunk_qne = True
+        self.chunk_logprob = self.chunk_qne = self.loop_critics = layout == "blocked"
         self.update = jax.jit(self._update, donate_argnums=0)
         self.act = jax.jit(self._act)
         self.act_eval = jax.jit(self._act_eval)
@@ -236,12 +246,12 @@ class Agent:
 
         # --- critic target: y = r + gamma mask (min_j Qbar_j(s', a') - alpha log pi(a'|s')) -----
         a_next, logp = self.next_action_logp(st.actor, nobs, k_next, k_lp, c.entropy_backup or c.auto_alpha)
-        q_next = self.q_reduce(nets.critic_apply_factored(st.critic_target, nobs, a_next), k_sub)
+        q_next = self.q_reduce(nets.critic_apply_factored(st.critic_target, nobs, a_next, self.loop_critics), k_sub)
         y = jax.lax.stop_gradient(soft_target(rew, batch["terminated"], q_next, logp, alpha, c.gamma,
                                               c.entropy_backup))
 
         def critic_loss(p):
-            q = nets.critic_apply_factored(p, obs, act)                                   # (E, B)
+            q = nets.critic_apply_factored(p, obs, act, self.loop_critics)               # (E, B)
             return jnp.sum(jnp.mean((q - y) ** 2, axis=-1)), q
 
         (closs, q), cgrad = jax.value_and_grad(critic_loss, has_aux=True)(st.critic)
@@ -307,7 +317,7 @@ class Agent:
         h = nets.critic_obs_features(target_params, obs)[:, :, None, :]                  # (E, B, 1, H)
 
         def q_cand(h, a):
-            return self.q_reduce(nets.critic_head(target_params, h, a), k_sub)            # (b, K)
+            return self.q_reduce(nets.critic_head(target_params, h, a, self.loop_critics), k_sub)  # (b, K)
 
         B, K = a0.shape[0], a0.shape[1]
         bc = self.qne_chunk(B, K)

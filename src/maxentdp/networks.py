@@ -151,19 +151,28 @@ def critic_obs_features(params: list, obs):
     return jax.vmap(lambda p: obs @ p[0]["kernel"][:s] + p[0]["bias"])(params)
 
 
-def critic_head(params: list, h0, act):
-    """Q_j from precomputed observation features h0 (E, ..., H) and actions (..., d) -> (E, ...)."""
+def critic_head(params: list, h0, act, loop: bool = False):
+    """Q_j from precomputed observation features h0 (E, ..., H) and actions (..., d) -> (E, ...).
+
+    ``loop=False`` maps the members with ``vmap`` (one batched matrix product per layer); ``loop=True``
+    applies them one after the other (E plain products per layer). Same values; on a CPU XLA's plain
+    products are faster than its batched one (QNE over 256 x 500 candidates with 2 critics: 165 vs
+    191 ms, ``benchmarks/RESULTS.md``), so the agent loops there.
+    """
 
     def one(p, h):
         d = act.shape[-1]
         x = jax.nn.relu(act @ p[0]["kernel"][-d:] + h)
         return mlp_apply(p[1:], x, jax.nn.relu)[..., 0]
 
-    return jax.vmap(one)(params, h0)
+    if not loop:
+        return jax.vmap(one)(params, h0)
+    members = jax.tree_util.tree_leaves(params)[0].shape[0]
+    return jnp.stack([one(jax.tree_util.tree_map(lambda x: x[j], params), h0[j]) for j in range(members)])
 
 
-def critic_apply_factored(params: list, obs, act):
-    return critic_head(params, critic_obs_features(params, obs), act)
+def critic_apply_factored(params: list, obs, act, loop: bool = False):
+    return critic_head(params, critic_obs_features(params, obs), act, loop)
 
 
 def q_min_subset(qs, key, subset: int):
