@@ -222,7 +222,7 @@ def test_chunked_logprob_equals_the_unchunked_reference():
     ag.chunk_logprob = False
     plain = ag.log_prob(st.actor, obs, a, jax.random.PRNGKey(2))
     # and both against the literal reference: concat-input network and the same noise
-    ref = dfn.log_prob(lambda x, l: nets.noise_apply(st.actor, obs[:, None, None, :], x, l),
+    ref = dfn.log_prob(lambda x, l: nets.noise_apply(st.actor, obs[:, None, :], x, l),
                        jax.random.PRNGKey(2), a, 5, 6, "paper")
     np.testing.assert_allclose(fast, plain, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(fast, ref, rtol=1e-5, atol=1e-4)

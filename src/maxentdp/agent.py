@@ -181,21 +181,19 @@ class Agent:
                                key, (*obs.shape[:-1], d), T)
 
     def log_prob(self, actor, obs, a, key):
-        """log pi(a|s) by seed Eq. 7. obs (B, S), a (B, d) -> (B,)."""
+        """log pi(a|s) by seed Eq. 7. obs (B, S), a (B, d) -> (B,).
+
+        The observation part of the first layer is computed once and the time part once per grid step;
+        the blocked layout runs the grid steps one at a time (the (B*N, H) activations stay in cache).
+        """
         c, d = self.cfg, self.act_dim
         h_obs = nets.noise_obs_features(actor, obs, d)[..., None, :]           # (B, 1, H)
 
-        def eps_fn(a_t, logsnr):                                                # (B,T,N,d), (T,1)
-            h_t = nets.noise_time_features(actor, logsnr, d)                    # (T, 1, H)
-            if not self.chunk_logprob:
-                return nets.noise_head(actor, h_obs[..., None, :, :] + h_t, a_t)
-            # One grid step at a time (lax.map): the (B*N, H) activations stay in cache instead of
-            # streaming (B*T*N, H) through memory; same values (tests/test_agent.py).
-            out = jax.lax.map(lambda x: nets.noise_head(actor, h_obs + x[1], x[0]),
-                              (jnp.moveaxis(a_t, -3, 0), h_t))                  # (T, B, N, d)
-            return jnp.moveaxis(out, 0, -3)
+        def eps_fn(a_t, logsnr):                                                # (B, N, d), ()
+            return nets.noise_head(actor, h_obs + nets.noise_time_features(actor, logsnr, d), a_t)
 
-        return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule)
+        return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule,
+                            map_steps=self.chunk_logprob)
 
     def qne_chunk(self, B: int, K: int) -> int:
         """States per block of the QNE critic evaluation: the largest divisor of B with <= 8192 rows."""

@@ -101,21 +101,28 @@ def clipped_eps(a_t, eps_hat, ab):
     return (a_t - jnp.sqrt(ab) * x0) / jnp.sqrt(1 - ab)
 
 
-def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper"):
+def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: bool = False):
     """Estimate log pi(a|s) by seed Eq. 7 (SPEC §4).
 
-    ``a`` is ``(..., d)``; ``eps_fn(a_t, logsnr)`` receives ``a_t`` of shape ``(..., T, N, d)``
-    and ``logsnr`` of shape ``(T, 1)``. Returns ``(...)``.
+    ``a`` is ``(..., d)``. The estimate is a sum over the T grid steps of ``logprob_grid``; step i
+    draws its N noises ``eps ~ N(0, I)`` of shape ``(..., N, d)`` from ``fold_in(key, i)`` and calls
+    ``eps_fn(a_t, logsnr)`` with that step's noisy actions ``a_t`` ``(..., N, d)`` and its log-SNR (a
+    scalar). The steps run as one batch (``vmap``) or, with ``map_steps``, one after the other
+    (``lax.map``: each step's activations stay in cache and no (..., T, N, d) array is ever made);
+    the two give the same numbers. Returns ``(...)``.
     """
     d = a.shape[-1]
     ab, w = logprob_grid(T, rule)
-    eps = rng.normal(key, (*a.shape[:-1], T, N, d))
-    sab = jnp.sqrt(ab)[:, None, None]
-    s1ab = jnp.sqrt(1 - ab)[:, None, None]
-    a_t = sab * a[..., None, None, :] + s1ab * eps                      # (..., T, N, d)
-    eps_hat = eps_fn(a_t, logsnr_from_alpha_bar(ab)[:, None])
-    eps_t = clipped_eps(a_t, eps_hat, ab[:, None, None])
-    err = jnp.mean(jnp.sum((eps - eps_t) ** 2, axis=-1), axis=-1)      # (..., T)
+
+    def step(i, abi, lsnr):
+        eps = rng.normal(jax.random.fold_in(key, i), (*a.shape[:-1], N, d))
+        a_t = jnp.sqrt(abi) * a[..., None, :] + jnp.sqrt(1 - abi) * eps              # (..., N, d)
+        eps_t = clipped_eps(a_t, eps_fn(a_t, lsnr), abi)
+        return jnp.mean(jnp.sum((eps - eps_t) ** 2, axis=-1), axis=-1)               # (...)
+
+    xs = (jnp.arange(T), ab, logsnr_from_alpha_bar(ab))
+    err = jax.lax.map(lambda x: step(*x), xs) if map_steps else jax.vmap(step)(*xs)   # (T, ...)
+    err = jnp.moveaxis(err, 0, -1)                                                     # (..., T)
     return -0.5 * d * math.log(2 * math.pi * math.e) + jnp.sum(w * (d * ab - err), axis=-1)
 
 
