@@ -63,13 +63,14 @@ def random_batch(rng, B, od, ad):
             "terminated": np.zeros(B, np.float32)}
 
 
-def bench_env(env_id: str, preset: str, updates: int, overrides: dict, rounds_of: int = 4) -> dict:
+def bench_env(env_id: str, preset: str, updates: int, overrides: dict, rounds_of: int = 4,
+              layout: str = "auto") -> dict:
     """Time ``updates`` updates after the compiling one, with 3 reference products before every ``rounds_of``."""
     cfg = make_config(preset, env=env_id, **overrides).resolved()
     env = envs.make_env(env_id)
     od, ad = envs.env_dims(env)
     env.close()
-    agent = Agent(cfg, od, ad)
+    agent = Agent(cfg, od, ad, layout=layout)
     state = agent.init(jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     batches = [random_batch(rng, cfg.batch_size, od, ad) for _ in range(4)]
@@ -104,7 +105,7 @@ def bench_env(env_id: str, preset: str, updates: int, overrides: dict, rounds_of
             "T_logprob": cfg.logprob_steps, "compile_s": round(compile_s, 3), "update_ms": round(upd, 3),
             "update_ms_min": round(1e3 * min(ts), 3), "act_ms": round(1e3 * statistics.median(acts), 3),
             "matmul_ms": round(mm, 3), "matmul_ms_min": round(min(ref.times), 3), "ratio": round(upd / mm, 3), "updates": updates,
-            "recompiled": agent.trace_count != 1}
+            "layout": agent.layout, "recompiled": agent.trace_count != 1}
 
 
 def main() -> None:
@@ -113,6 +114,8 @@ def main() -> None:
     p.add_argument("--env", default="HalfCheetah-v5", help="an env id, or 'all' for the seed's six tasks")
     p.add_argument("--updates", type=int, default=20, help="timed updates after the first (compiling) one")
     p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--layout", default="auto", choices=["auto", "blocked", "flat"],
+                   help="the agent's layout of the hot paths (auto: blocked on CPU, flat elsewhere)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     overrides = {} if a.batch_size is None else {"batch_size": a.batch_size}
@@ -121,7 +124,7 @@ def main() -> None:
     print(f"{'env':16s} {'preset':6s} {'device':8s} {'compile_s':>9s} {'update_ms':>10s} {'act_ms':>7s} "
           f"{'matmul_ms':>9s} {'ratio':>6s}")
     for e in ids:
-        r = bench_env(e, a.preset, a.updates, overrides)
+        r = bench_env(e, a.preset, a.updates, overrides, layout=a.layout)
         results.append(r)
         print(f"{r['env']:16s} {r['preset']:6s} {r['platform']:8s} {r['compile_s']:9.2f} {r['update_ms']:10.2f} "
               f"{r['act_ms']:7.2f} {r['matmul_ms']:9.2f} {r['ratio']:6.2f}", flush=True)

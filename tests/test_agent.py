@@ -246,6 +246,23 @@ def test_blocked_and_flat_layouts_make_the_same_update(extra):
         np.testing.assert_allclose(x, y, rtol=2e-5, atol=2e-6)
 
 
+def test_seeds_mapped_one_after_the_other_equal_the_vmapped_seeds():
+    # update_many / act_many: lax.map over the seed axis (blocked layout) against vmap (flat layout).
+    c = tiny(critics=3, ucb_coef=0.1)
+    blocked, flat = Agent(c, OBS, ACT, layout="blocked"), Agent(c, OBS, ACT, layout="flat")
+    states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[blocked.init(jax.random.PRNGKey(i)) for i in (0, 5)])
+    b = {k: np.stack([v, v[::-1]]) for k, v in batch(1).items()}
+    s1, m1 = blocked.update_many(jax.tree_util.tree_map(jnp.copy, states), b)
+    s2, m2 = flat.update_many(jax.tree_util.tree_map(jnp.copy, states), b)
+    for k in m1:
+        np.testing.assert_allclose(m1[k], m2[k], rtol=2e-5, atol=2e-5, err_msg=k)
+    obs = jnp.ones((2, OBS))
+    _, a1, i1 = blocked.act_many(s1, obs)
+    _, a2, i2 = flat.act_many(s1, obs)
+    assert a1.shape == (2, ACT)
+    np.testing.assert_allclose(a1, a2, rtol=1e-5, atol=1e-5)
+
+
 def test_unknown_layout_is_refused():
     with pytest.raises(ValueError, match="layout"):
         Agent(tiny(), OBS, ACT, layout="sideways")

@@ -122,9 +122,13 @@ class Agent:
         self.update = jax.jit(self._update, donate_argnums=0)
         self.act = jax.jit(self._act)
         self.act_eval = jax.jit(self._act_eval)
-        # Several seeds at once: the same pure functions mapped over a leading seed axis of the state.
-        self.update_many = jax.jit(jax.vmap(self._update), donate_argnums=0)
-        self.act_many = jax.jit(jax.vmap(self._act))
+        # Several seeds at once: the same pure functions mapped over a leading seed axis of the state --
+        # vmapped (one batched computation, for accelerators) or, in the blocked layout, one seed after
+        # the other inside the one compiled function (lax.map): on a CPU one seed already keeps every
+        # core busy, and vmap would turn each product into XLA's slower batched product.
+        seeds_map = jax.vmap if layout == "flat" else (lambda f: lambda *xs: jax.lax.map(lambda x: f(*x), xs))
+        self.update_many = jax.jit(seeds_map(self._update), donate_argnums=0)
+        self.act_many = jax.jit(seeds_map(self._act))
         self.init = jax.jit(self._init)
         self.all_finite = jax.jit(self._all_finite)  # (state) -> bool: every float leaf finite
 

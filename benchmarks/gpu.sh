@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The prepared accelerator check of issue 4 (and issue 5's multi-seed goal): one script, ~6 minutes
+# on one H100, with a CUDA build of JAX installed (`pip install -e . "jax[cuda12]"`).
+#
+#   bash benchmarks/gpu.sh [OUT_DIR]        # writes OUT_DIR/*.json and OUT_DIR/gpu.log
+#
+# 1. the paper update on HalfCheetah-v5 in both layouts (`flat`, the accelerator default, and
+#    `blocked`, the CPU one), since the layout choice on a GPU has not been measured yet;
+# 2. the same on Humanoid-v5 (the largest task) in the default layout;
+# 3. five seeds in one vmapped update against one seed (goal: ratio <= 1.5);
+# 4. whole training: steps per second and the share of wall time outside the update.
+set -euo pipefail
+OUT=${1:-${OUT:-gpu_results}}
+mkdir -p "$OUT"
+cd "$(dirname "$0")/.."
+python -c "import jax; print('devices:', jax.devices())" | tee "$OUT/gpu.log"
+run() { local name=$1; shift; echo "== $name: $*" | tee -a "$OUT/gpu.log"; "$@" 2>&1 | tee -a "$OUT/gpu.log" | tail -1 > "$OUT/$name.json"; }
+run halfcheetah_flat    python benchmarks/update_step.py --preset paper --env HalfCheetah-v5 --layout flat --updates 50 --json
+run halfcheetah_blocked python benchmarks/update_step.py --preset paper --env HalfCheetah-v5 --layout blocked --updates 50 --json
+run humanoid            python benchmarks/update_step.py --preset paper --env Humanoid-v5 --updates 50 --json
+run multi_seed          python benchmarks/multi_seed.py --env HalfCheetah-v5 --preset paper --seeds 5 --updates 20 --json
+run train_speed         python benchmarks/train_speed.py --env HalfCheetah-v5 --preset paper --updates 300
+echo "done: $OUT" | tee -a "$OUT/gpu.log"
