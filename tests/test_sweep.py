@@ -116,7 +116,10 @@ def test_sweep_bad_input_is_one_paragraph(tmp_path, capsys):
 
 def test_ray_sweep_stopped_midway_resumes(tmp_path):
     pytest.importorskip("ray")
-    exp, runs = experiment(tmp_path, steps=1000), tmp_path / "runs"
+    # Long enough trials (3000 tiny steps) that the stop lands midway: at 1000 steps one trial once finished
+    # in the second between its checkpoint at step 100 and the signal reaching it.
+    steps = 3000
+    exp, runs = experiment(tmp_path, steps=steps), tmp_path / "runs"
     van = runs / "tiny" / "InvertedPendulum-v5" / "vanilla" / "seed0"
     # 1. a Ray sweep stopped with SIGTERM once a trial has its first checkpoint: the running Ray tasks are
     #    cancelled, their trials checkpoint at the current step and stop, the sweep exits 130
@@ -131,7 +134,7 @@ def test_ray_sweep_stopped_midway_resumes(tmp_path):
     status = json.loads((runs / "tiny" / "sweep.json").read_text())["trials"]
     assert status["InvertedPendulum-v5/vanilla/seed0"]["status"] == "interrupted"
     stopped_at = reached_step(van)
-    assert 100 <= stopped_at < 1000
+    assert 100 <= stopped_at < steps
     # 2. rerun: the stopped trials resume from their checkpoints and finish
     r = subprocess.run(sweep_cmd(exp, runs, "--backend", "ray", "--cpus-per-trial", "1"), capture_output=True,
                        text=True, timeout=600)
@@ -141,7 +144,7 @@ def test_ray_sweep_stopped_midway_resumes(tmp_path):
                                                            "InvertedPendulum-v5/rnd/seed0": "done"}
     log = open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
     assert "stopped by signal" in log and f"resumed from step {stopped_at}" in log
-    assert steps_logged(van)[-1] == 1000
+    assert steps_logged(van)[-1] == steps
     # the report of this real sweep: one row per variant, the final evaluation of each run
     assert main(["report", str(runs), "--out", str(tmp_path / "report")]) == 0
     rows = list(csv.DictReader(open(tmp_path / "report" / "table1.csv")))
