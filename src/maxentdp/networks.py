@@ -32,7 +32,7 @@ def mish(x):
     """mish with one exp: tanh(log(1 + n)) = n(n+2) / (n(n+2) + 2) = 1 - 2 / (n(n+2) + 2), n = e^x.
 
     So mish(x) = x - 2x / (n(n+2) + 2). Same function as :func:`mish_reference` (max abs difference
-    ~2e-6 in float32, tested) at about half its cost. The exponent is capped at 20: beyond it the
+    ~2e-6 in float32, tested), one exp and one division. The exponent is capped at 20: beyond it the
     correction 2x / (n(n+2) + 2) is below 1e-16 x, so the result is x to float32 precision, without a
     select.
     """
