@@ -178,7 +178,11 @@ class RayBackend:
         return ref
 
     def wait(self):
-        done, _ = self.ray.wait(list(self.refs), num_returns=1)
+        # Wait in one-second slices: a signal handler (SIGTERM, Ctrl-C) only runs when the main thread is
+        # back in Python, and a single blocking ray.wait would hold it until a trial finished.
+        done = []
+        while not done:
+            done, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=1.0)
         out = []
         for ref in done:
             self.refs.pop(ref)
