@@ -68,8 +68,14 @@ def group_command(trials: list[Trial], group_dir: Path) -> list[str] | None:
             "--no-progress"]
 
 
-def run_trial_process(args: list[str], log_path: str, procs: set | None = None) -> int:
-    """Run ``python -m maxentdp ARGS`` (this machine's python), output appended to ``log_path``; exit status."""
+STOP_FILE = ".stop"  # in a sweep's logs directory: its running Ray trials stop (checkpoint) when it appears
+
+
+def run_trial_process(args: list[str], log_path: str, procs: set | None = None, stop_file: str | None = None) -> int:
+    """Run ``python -m maxentdp ARGS`` (this machine's python), output appended to ``log_path``; exit status.
+
+    The trial is stopped cleanly (SIGTERM: it checkpoints) when this process is cancelled or, checked every
+    second, when ``stop_file`` exists."""
     cmd = [sys.executable, "-m", "maxentdp", *args]
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
@@ -83,7 +89,9 @@ def run_trial_process(args: list[str], log_path: str, procs: set | None = None) 
                 try:
                     return proc.wait(timeout=1.0)
                 except subprocess.TimeoutExpired:
-                    pass
+                    if stop_file is not None and os.path.exists(stop_file):
+                        stop_process(proc)
+                        return proc.wait()
         except BaseException:  # this process is stopping (Ray cancelled the task): stop the trial cleanly
             stop_process(proc)
             raise
@@ -112,8 +120,11 @@ def stop_on_sigterm() -> None:
 
 
 def _ray_trial(args: list[str], log: str) -> int:
-    """A Ray task: on the worker, with its own python; the runs dir must be on a shared file system."""
-    return run_trial_process(args, log)
+    """A Ray task: on the worker, with its own python; the runs dir must be on a shared file system.
+
+    Besides Ray's cancellation, the task watches the sweep's stop file (next to the log), which the sweep
+    writes when it is stopped: a cancellation does not always reach a running task's Python."""
+    return run_trial_process(args, log, stop_file=str(Path(log).parent / STOP_FILE))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -171,8 +182,13 @@ class RayBackend:
         stop_on_sigterm()  # ray.init replaces the SIGTERM handler with one that aborts the driver
         self.capacity = None  # Ray queues the tasks; its resources decide how many run at once
         self.refs = {}
+        self.stop_files = set()
 
     def submit(self, args: list[str], log: Path):
+        stop = Path(log).parent / STOP_FILE
+        if stop not in self.stop_files:  # a stop file left by an earlier, stopped sweep
+            stop.unlink(missing_ok=True)
+            self.stop_files.add(stop)
         ref = self._task.remote(args, str(log))
         self.refs[ref] = args
         return ref
@@ -194,9 +210,13 @@ class RayBackend:
 
     def close(self):
         if self.refs:  # only while stopping early: the tasks stop their trials, which checkpoint
+            for stop in self.stop_files:
+                stop.write_text("stopped\n")
             for ref in self.refs:
                 self.ray.cancel(ref)
             self.ray.wait(list(self.refs), num_returns=len(self.refs), timeout=150)
+        for stop in self.stop_files:
+            stop.unlink(missing_ok=True)
         if self.started:
             self.ray.shutdown()
 
