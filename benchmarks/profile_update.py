@@ -17,7 +17,9 @@ import collections
 import glob
 import gzip
 import json
+import sys
 import tempfile
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -25,6 +27,8 @@ import numpy as np
 from maxentdp import envs
 from maxentdp.agent import Agent
 from maxentdp.config import make_config
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from update_step import random_batch  # noqa: E402
 
 
 def main() -> None:
@@ -42,11 +46,7 @@ def main() -> None:
     env.close()
     agent = Agent(cfg, od, ad, layout=a.layout)
     state = agent.init(jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    B = cfg.batch_size
-    batch = {"obs": rng.normal(size=(B, od)).astype(np.float32), "action": rng.uniform(-1, 1, (B, ad)).astype(np.float32),
-             "reward": rng.normal(size=B).astype(np.float32), "next_obs": rng.normal(size=(B, od)).astype(np.float32),
-             "terminated": np.zeros(B, np.float32)}
+    batch = random_batch(np.random.default_rng(0), cfg.batch_size, od, ad)
     for _ in range(2):
         state, m = agent.update(state, batch)
         jax.block_until_ready(m)

@@ -49,12 +49,6 @@ class MatmulReference:
         return statistics.median(self.times)
 
 
-def matmul_ms(reps: int = 7) -> float:
-    ref = MatmulReference()
-    ref.time(reps)
-    return ref.median()
-
-
 def random_batch(rng, B, od, ad):
     return {"obs": rng.normal(size=(B, od)).astype(np.float32),
             "action": rng.uniform(-1, 1, (B, ad)).astype(np.float32),
