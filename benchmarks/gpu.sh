@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The prepared accelerator check of issue 4 (and issue 5's multi-seed goal): one script, ~6 minutes
+# The prepared accelerator check of issue 4 (and issue 5's multi-seed goal): one script, ~8 minutes
 # on one H100, with a CUDA build of JAX installed (`pip install -e . "jax[cuda12]"`).
 #
 #   bash benchmarks/gpu.sh [OUT_DIR]        # writes OUT_DIR/*.json and OUT_DIR/gpu.log
@@ -8,7 +8,9 @@
 #    `blocked`, the CPU one), since the layout choice on a GPU has not been measured yet;
 # 2. the same on Humanoid-v5 (the largest task) in the default layout;
 # 3. five seeds in one vmapped update against one seed (goal: ratio <= 1.5);
-# 4. whole training: steps per second and the share of wall time outside the update.
+# 4. whole training: steps per second and the share of wall time outside the update;
+# 5. the matmul precisions: the update with TF32 and with bfloat16 products (the default, float32, is
+#    item 1), and what bfloat16 does to QNE's weights and the log-probability (benchmarks/precision.py).
 set -euo pipefail
 OUT=${1:-${OUT:-gpu_results}}
 mkdir -p "$OUT"
@@ -20,4 +22,7 @@ run halfcheetah_blocked python benchmarks/update_step.py --preset paper --env Ha
 run humanoid            python benchmarks/update_step.py --preset paper --env Humanoid-v5 --updates 50 --json
 run multi_seed          python benchmarks/multi_seed.py --env HalfCheetah-v5 --preset paper --seeds 5 --updates 20 --json
 run train_speed         python benchmarks/train_speed.py --env HalfCheetah-v5 --preset paper --updates 300
+run halfcheetah_tf32    python benchmarks/update_step.py --preset paper --env HalfCheetah-v5 --matmul-precision tensorfloat32 --updates 50 --json
+run halfcheetah_bf16    python benchmarks/update_step.py --preset paper --env HalfCheetah-v5 --matmul-precision bfloat16 --updates 50 --json
+run precision           python benchmarks/precision.py --env HalfCheetah-v5 --updates 20 --json
 echo "done: $OUT" | tee -a "$OUT/gpu.log"

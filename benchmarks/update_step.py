@@ -4,7 +4,7 @@
     python benchmarks/update_step.py --preset paper --env all --updates 10
 
 ``ratio = update_ms / matmul_ms`` where ``matmul_ms`` is the median time, in the same process, of a
-jitted float32 (128000 x 256) @ (256 x 256) product: the reference that makes numbers from noisy,
+jitted float32 (128000 x 256) @ (256 x 256) product (precision "highest": true float32 on GPUs too): the reference that makes numbers from noisy,
 shared machines comparable. The reference is timed in rounds interleaved with the updates (a few
 products, then a few updates, and so on), so that both see the same spells of noise from other
 tenants of the machine. With ``--json`` the last line of output is one JSON object per env
@@ -35,7 +35,7 @@ class MatmulReference:
     def __init__(self):
         self.a = jax.random.normal(jax.random.PRNGKey(0), (128000, 256), jnp.float32)
         self.b = jax.random.normal(jax.random.PRNGKey(1), (256, 256), jnp.float32)
-        self.f = jax.jit(lambda x, y: x @ y)
+        self.f = jax.jit(lambda x, y: jnp.matmul(x, y, precision="highest"))  # true float32, also on GPUs
         self.f(self.a, self.b).block_until_ready()
         self.times: list[float] = []
 
@@ -99,7 +99,7 @@ def bench_env(env_id: str, preset: str, updates: int, overrides: dict, rounds_of
             "T_logprob": cfg.logprob_steps, "compile_s": round(compile_s, 3), "update_ms": round(upd, 3),
             "update_ms_min": round(1e3 * min(ts), 3), "act_ms": round(1e3 * statistics.median(acts), 3),
             "matmul_ms": round(mm, 3), "matmul_ms_min": round(min(ref.times), 3), "ratio": round(upd / mm, 3), "updates": updates,
-            "layout": agent.layout, "recompiled": agent.trace_count != 1}
+            "layout": agent.layout, "matmul_precision": cfg.matmul_precision, "recompiled": agent.trace_count != 1}
 
 
 def main() -> None:
@@ -110,9 +110,13 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--layout", default="auto", choices=["auto", "blocked", "flat"],
                    help="the agent's layout of the hot paths (auto: blocked on CPU, flat elsewhere)")
+    p.add_argument("--matmul-precision", default="float32", choices=["float32", "tensorfloat32", "bfloat16"],
+                   help="the agent's --matmul-precision (the reference product stays float32)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
-    overrides = {} if a.batch_size is None else {"batch_size": a.batch_size}
+    overrides = {"matmul_precision": a.matmul_precision}
+    if a.batch_size is not None:
+        overrides["batch_size"] = a.batch_size
     ids = SEED_ENVS if a.env == "all" else [a.env]
     results = []
     print(f"{'env':16s} {'preset':6s} {'device':8s} {'compile_s':>9s} {'update_ms':>10s} {'act_ms':>7s} "

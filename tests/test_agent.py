@@ -315,3 +315,41 @@ def test_sac_policy_density_and_update():
         st, m = ag.update(st, batch(i))
     assert ag.trace_count == 1 and bool(m["ok"])
     assert set(ag.metric_names()) == set(m) - {"ok"}
+
+
+def _dot_lines(agent, st, b):
+    text = jax.jit(agent._update).lower(st, b).as_text()
+    return [line for line in text.splitlines() if "stablehlo.dot_general" in line]
+
+
+@pytest.mark.parametrize("precision,marker", [("float32", "precision = [HIGHEST, HIGHEST]"),
+                                              ("tensorfloat32", "precision = [HIGH, HIGH]")])
+def test_every_product_of_the_update_carries_the_configured_precision(precision, marker):
+    # float32 (the default) must be *asked for*: JAX's default precision computes float32 products with
+    # TF32 on recent NVIDIA GPUs. The lowered update is the same program on every platform, so this CPU
+    # test checks what a GPU would be told, backward passes included.
+    ag = Agent(tiny(auto_alpha=True, critics=3, matmul_precision=precision), OBS, ACT)
+    lines = _dot_lines(ag, ag.init(jax.random.PRNGKey(0)), batch(0))
+    assert len(lines) > 20
+    assert all(marker in line for line in lines), [x for x in lines if marker not in x][:3]
+
+
+def test_bfloat16_products_round_the_operands_and_stay_close_to_float32():
+    c32, c16 = tiny(), tiny(matmul_precision="bfloat16")
+    a32, a16 = Agent(c32, OBS, ACT), Agent(c16, OBS, ACT)
+    st = a32.init(jax.random.PRNGKey(0))
+    lines = _dot_lines(a16, st, batch(0))
+    forward = [x for x in lines if "xbf16>, tensor<" in x and "-> tensor<" in x and x.rstrip().endswith("xf32>")]
+    assert forward, lines[:3]     # bf16 operands, float32 results
+    b = batch(0)
+    s32, m32 = jax.jit(a32._update)(st, b)
+    s16, m16 = jax.jit(a16._update)(st, b)
+    assert float(m32["train/critic_loss"]) != float(m16["train/critic_loss"])     # the setting took effect
+    for k in ("train/critic_loss", "train/actor_loss", "train/q_mean", "train/logp_next"):
+        np.testing.assert_allclose(m16[k], m32[k], rtol=3e-2, atol=3e-2, err_msg=k)
+    # Outside any agent function the networks compute in float32.
+    x, w = jnp.linspace(-1, 1, 12).reshape(3, 4), jnp.linspace(0, 1, 20).reshape(4, 5)
+    np.testing.assert_allclose(nets.matmul(x, w), np.asarray(x) @ np.asarray(w), rtol=1e-6)
+    with pytest.raises(ValueError, match="matmul precision"):
+        with nets.matmul_precision("float16"):
+            pass

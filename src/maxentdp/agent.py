@@ -8,6 +8,7 @@ synchronisation and can be ``vmap``-ed over seeds.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Optional
 
@@ -119,6 +120,10 @@ class Agent:
         self.alpha_ref = float(ref if ref is not None else c.temperature)
         self.trace_count = 0
         self.chunk_logprob = self.chunk_qne = self.loop_critics = layout == "blocked"
+        # Traced inside the configured matmul precision (networks.matmul_precision; float32 by default).
+        self._update = self._at_precision(self._update)
+        self._act = self._at_precision(self._act)
+        self._act_eval = self._at_precision(self._act_eval)
         self.update = jax.jit(self._update, donate_argnums=0)
         self.act = jax.jit(self._act)
         self.act_eval = jax.jit(self._act_eval)
@@ -131,6 +136,16 @@ class Agent:
         self.act_many = jax.jit(seeds_map(self._act))
         self.init = jax.jit(self._init)
         self.all_finite = jax.jit(self._all_finite)  # (state) -> bool: every float leaf finite
+
+    def _at_precision(self, f):
+        """``f`` traced with every network matrix product at ``cfg.matmul_precision``."""
+
+        @functools.wraps(f)
+        def traced(*args):
+            with nets.matmul_precision(self.cfg.matmul_precision):
+                return f(*args)
+
+        return traced
 
     # ----------------------------------------------------------------------------------------
     def _init(self, key) -> AgentState:

@@ -98,6 +98,13 @@ class Config:
     # --- UCB ------------------------------------------------------------------------------------
     ucb_coef: float = _f(0.0, "lambda: act by argmax mean + lambda*std over the critic ensemble (0 = off).")
     ucb_candidates: int = _f(10, "Policy samples scored by the UCB rule when --ucb-coef > 0.")
+    # --- arithmetic ------------------------------------------------------------------------------
+    matmul_precision: str = _f(
+        "float32", "Matrix products of every network: 'float32' (the paper's arithmetic, also on GPUs, where JAX "
+                   "would otherwise use TF32), 'tensorfloat32' (TF32 on GPUs that have it; a CPU computes float32) or "
+                   "'bfloat16' (operands rounded to bfloat16, float32 accumulation; faster on CPUs with AMX/AVX512-BF16 "
+                   "and on GPUs, but QNE's softmax(Q/alpha) amplifies the rounding, see benchmarks/RESULTS.md).",
+        choices=("float32", "tensorfloat32", "bfloat16"))
     # --- evaluation, logging, checkpoints -------------------------------------------------------
     eval_every: int = _f(10_000, "Evaluate every this many environment steps (and at the end).")
     eval_episodes: int = _f(10, "Episodes per evaluation.")

@@ -15,12 +15,46 @@ QNE candidates or the N x T log-probability samples, so they are computed once a
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 
 _xavier = jax.nn.initializers.xavier_uniform()
+
+#: ``--matmul-precision`` values: how every matrix product of the networks is computed.
+PRECISIONS = ("float32", "tensorfloat32", "bfloat16")
+_precision = contextvars.ContextVar("maxentdp_matmul_precision", default="float32")
+
+
+@contextlib.contextmanager
+def matmul_precision(name: str):
+    """Trace-time context: every :func:`matmul` traced inside it uses precision ``name``.
+
+    ``float32`` (the default, the paper's arithmetic) asks XLA for true float32 products
+    (``Precision.HIGHEST``): without it JAX computes float32 products on recent NVIDIA GPUs with
+    TensorFloat-32 (10 mantissa bits), so the same configuration would compute different numbers
+    on a CPU and a GPU. ``tensorfloat32`` allows TF32 on GPUs that have it (a CPU computes float32).
+    ``bfloat16`` rounds both operands to bfloat16 (8 mantissa bits) and accumulates in float32, on
+    every platform (explicit casts). The agent traces its jitted functions inside this context.
+    """
+    if name not in PRECISIONS:
+        raise ValueError(f"matmul precision must be one of {PRECISIONS}, not {name!r}")
+    token = _precision.set(name)
+    try:
+        yield
+    finally:
+        _precision.reset(token)
+
+
+def matmul(x, w):
+    """``x @ w`` at the precision of the enclosing :func:`matmul_precision` (float32 outside one)."""
+    p = _precision.get()
+    if p == "bfloat16":
+        return jnp.matmul(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+    return jnp.matmul(x, w, precision="highest" if p == "float32" else "high")
 
 
 def mish_reference(x):
@@ -51,7 +85,7 @@ def mlp_init(key, sizes: Sequence[int]) -> list:
 
 def mlp_apply(layers: list, x, act, activate_final: bool = False):
     for i, layer in enumerate(layers):
-        x = x @ layer["kernel"] + layer["bias"]
+        x = matmul(x, layer["kernel"]) + layer["bias"]
         if i < len(layers) - 1 or activate_final:
             x = act(x)
     return x
@@ -101,19 +135,19 @@ def _split_first(params: dict, act_dim: int):
 def noise_obs_features(params: dict, obs, act_dim: int):
     """The observation part of the first layer plus its bias: (..., S) -> (..., H)."""
     _, w_s, _ = _split_first(params, act_dim)
-    return obs @ w_s + params["main"][0]["bias"]
+    return matmul(obs, w_s) + params["main"][0]["bias"]
 
 
 def noise_time_features(params: dict, logsnr, act_dim: int):
     """The time-embedding part of the first layer: (...,) -> (..., H)."""
     _, _, w_t = _split_first(params, act_dim)
-    return time_embedding(params, logsnr) @ w_t
+    return matmul(time_embedding(params, logsnr), w_t)
 
 
 def noise_head(params: dict, h0, a_t):
     """The rest of eps_phi given the precomputed ``h0 = s@W_s + temb@W_t + b`` (broadcastable)."""
     w_a, _, _ = _split_first(params, a_t.shape[-1])
-    x = mish(a_t @ w_a + h0)
+    x = mish(matmul(a_t, w_a) + h0)
     return mlp_apply(params["main"][1:], x, mish)
 
 
@@ -148,7 +182,7 @@ def critic_apply(params: list, obs, act):
 def critic_obs_features(params: list, obs):
     """Observation part of every member's first layer plus bias: (..., S) -> (E, ..., H)."""
     s = obs.shape[-1]
-    return jax.vmap(lambda p: obs @ p[0]["kernel"][:s] + p[0]["bias"])(params)
+    return jax.vmap(lambda p: matmul(obs, p[0]["kernel"][:s]) + p[0]["bias"])(params)
 
 
 def critic_head(params: list, h0, act, loop: bool = False):
@@ -162,7 +196,7 @@ def critic_head(params: list, h0, act, loop: bool = False):
 
     def one(p, h):
         d = act.shape[-1]
-        x = jax.nn.relu(act @ p[0]["kernel"][-d:] + h)
+        x = jax.nn.relu(matmul(act, p[0]["kernel"][-d:]) + h)
         return mlp_apply(p[1:], x, jax.nn.relu)[..., 0]
 
     if not loop:
