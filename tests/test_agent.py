@@ -339,8 +339,13 @@ def test_bfloat16_products_round_the_operands_and_stay_close_to_float32():
     a32, a16 = Agent(c32, OBS, ACT), Agent(c16, OBS, ACT)
     st = a32.init(jax.random.PRNGKey(0))
     lines = _dot_lines(a16, st, batch(0))
-    forward = [x for x in lines if "xbf16>, tensor<" in x and "-> tensor<" in x and x.rstrip().endswith("xf32>")]
-    assert forward, lines[:3]     # bf16 operands, float32 results
+    def bf16_products(lines):     # bf16 operands, float32 results
+        return [x for x in lines if "xbf16>, tensor<" in x and x.rstrip().endswith("xf32>")]
+
+    assert bf16_products(lines), lines[:3]
+    from maxentdp.agent import make_agent   # the SAC baseline goes through the same products
+    sac = make_agent(tiny(algo="sac", matmul_precision="bfloat16"), OBS, ACT)
+    assert bf16_products(_dot_lines(sac, sac.init(jax.random.PRNGKey(0)), batch(0)))
     b = batch(0)
     s32, m32 = jax.jit(a32._update)(st, b)
     s16, m16 = jax.jit(a16._update)(st, b)

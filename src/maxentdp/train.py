@@ -257,9 +257,10 @@ def train(cfg: Config, run_dir: Path | None = None, resume: bool = False, overri
     nbytes = predicted_nbytes(cfg.buffer_size, obs_dim, act_dim)
     if not quiet:
         who = f"seed {cfg.seed}" if S == 1 else f"seeds {','.join(str(s.cfg.seed) for s in seats)}"
+        prec = "" if cfg.matmul_precision == "float32" else f" | {cfg.matmul_precision} products"
         print(f"maxentdp {__version__} | {cfg.env} | preset {cfg.preset} | {who} | {cfg.steps} steps | "
               f"replay {cfg.buffer_size} transitions = {S * nbytes / 2**20:.1f} MiB | device "
-              f"{jax.devices()[0].platform} | run dir {parent if parent is not None else dirs[0]}", file=sys.stderr)
+              f"{jax.devices()[0].platform}{prec} | run dir {parent if parent is not None else dirs[0]}", file=sys.stderr)
 
     agent = make_agent(cfg, obs_dim, act_dim)
     states = [agent.init(jax.random.PRNGKey(s.cfg.seed)) for s in seats]
