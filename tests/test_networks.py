@@ -8,12 +8,20 @@ from maxentdp import networks as nets
 
 
 def test_mish_equals_reference_and_its_gradient():
-    x = jnp.linspace(-40.0, 40.0, 20001)
+    x = jnp.linspace(-100.0, 100.0, 40001)
     np.testing.assert_allclose(nets.mish(x), nets.mish_reference(x), atol=3e-6, rtol=1e-5)
     g = jax.vmap(jax.grad(nets.mish))(x)
     g_ref = jax.vmap(jax.grad(nets.mish_reference))(x)
     np.testing.assert_allclose(g, g_ref, atol=1e-5)
     assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_bounded_exp_against_float64_and_its_derivative():
+    x = jnp.linspace(-80.0, 20.0, 400001)
+    exact = np.exp(np.asarray(x, np.float64))
+    rel = np.abs(np.asarray(nets.exp_bounded(x), np.float64) - exact) / exact
+    assert rel.max() < 5e-7, rel.max()                   # float32 eps is 1.2e-7; jnp.exp reaches ~8e-8 here
+    np.testing.assert_allclose(jax.vmap(jax.grad(nets.exp_bounded))(x), nets.exp_bounded(x), rtol=0)
 
 
 def test_noise_net_architecture():

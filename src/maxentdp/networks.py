@@ -62,15 +62,39 @@ def mish_reference(x):
     return x * jnp.tanh(jax.nn.softplus(x))
 
 
+@jax.custom_jvp
+def exp_bounded(x):
+    """e^x for float32 x in [-80, 20], in eight multiply-adds: one ulp or so (tested against ``jnp.exp``).
+
+    Cody-Waite reduction x = k ln 2 + r (|r| <= ln 2 / 2, ln 2 split in two so that r is exact to
+    float32), e^r by its degree-6 Taylor polynomial (remainder |r|^7 / 7! < 1.2e-7), and 2^k added to
+    the exponent bits (k in [-116, 29] keeps the result a normal float). XLA's general ``exp`` spends
+    more on the range checks this bounded input does not need; inside the paper update this version
+    makes mish ~20 ms (4 %) cheaper on a 2-core CPU (benchmarks/RESULTS.md). Its derivative is e^x.
+    """
+    k = jnp.round(x * 1.4426950408889634)
+    r = (x - k * 0.693145751953125) - k * 1.428606765330187e-06
+    p = 1.0 + r * (1.0 + r * (0.5 + r * (1 / 6 + r * (1 / 24 + r * (1 / 120 + r * (1 / 720))))))
+    bits = jax.lax.bitcast_convert_type(p, jnp.int32) + (k.astype(jnp.int32) << 23)
+    return jax.lax.bitcast_convert_type(bits, jnp.float32)
+
+
+@exp_bounded.defjvp
+def _exp_bounded_jvp(primals, tangents):
+    y = exp_bounded(primals[0])
+    return y, y * tangents[0]
+
+
 def mish(x):
     """mish with one exp: tanh(log(1 + n)) = n(n+2) / (n(n+2) + 2) = 1 - 2 / (n(n+2) + 2), n = e^x.
 
     So mish(x) = x - 2x / (n(n+2) + 2). Same function as :func:`mish_reference` (max abs difference
-    ~2e-6 in float32, tested), one exp and one division. The exponent is capped at 20: beyond it the
-    correction 2x / (n(n+2) + 2) is below 1e-16 x, so the result is x to float32 precision, without a
-    select.
+    ~2e-6 in float32, tested), one exp and one division. The exponent is clipped to [-80, 20]: beyond 20
+    the correction 2x / (n(n+2) + 2) is below 1e-16 x, so the result is x to float32 precision; below
+    -80 n is below 2e-35 and the result is x n = 0 to float32 precision. The exp is
+    :func:`exp_bounded`.
     """
-    n = jnp.exp(jnp.minimum(x, 20.0))
+    n = exp_bounded(jnp.clip(x, -80.0, 20.0))
     return x - 2.0 * x / (n * (n + 2.0) + 2.0)
 
 
