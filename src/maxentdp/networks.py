@@ -64,13 +64,15 @@ def mish_reference(x):
 
 @jax.custom_jvp
 def exp_bounded(x):
-    """e^x for float32 x in [-80, 20], in eight multiply-adds: one ulp or so (tested against ``jnp.exp``).
+    """e^x for float32 x in [-80, 20] in a few multiply-adds, within 2.4e-7 relative (about two ulp; tested).
 
     Cody-Waite reduction x = k ln 2 + r (|r| <= ln 2 / 2, ln 2 split in two so that r is exact to
     float32), e^r by its degree-6 Taylor polynomial (remainder |r|^7 / 7! < 1.2e-7), and 2^k added to
     the exponent bits (k in [-116, 29] keeps the result a normal float). XLA's general ``exp`` spends
     more on the range checks this bounded input does not need; inside the paper update this version
-    makes mish ~20 ms (4 %) cheaper on a 2-core CPU (benchmarks/RESULTS.md). Its derivative is e^x.
+    makes the update 4-7 % cheaper on a 2-core CPU (benchmarks/RESULTS.md). Its derivative is e^x.
+    Outside [-80, 20] the result is wrong: callers clip (a NaN input gives garbage, so :func:`mish`
+    keeps NaN through its ``x`` terms).
     """
     k = jnp.round(x * 1.4426950408889634)
     r = (x - k * 0.693145751953125) - k * 1.428606765330187e-06
