@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from maxentdp import envs
-from maxentdp.agent import Agent
+from maxentdp.agent import LAYOUTS, Agent
 from maxentdp.config import make_config
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from update_step import random_batch  # noqa: E402
@@ -37,7 +37,7 @@ def main() -> None:
     p.add_argument("--env", default="HalfCheetah-v5")
     p.add_argument("--updates", type=int, default=3)
     p.add_argument("--top", type=int, default=30)
-    p.add_argument("--layout", default="auto", choices=["auto", "blocked", "flat"])
+    p.add_argument("--layout", default="auto", choices=LAYOUTS)
     p.add_argument("--keep", default=None, help="write the trace here instead of a temporary directory")
     a = p.parse_args()
     cfg = make_config(a.preset, env=a.env).resolved()

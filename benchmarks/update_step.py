@@ -23,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from maxentdp import envs
-from maxentdp.agent import Agent
-from maxentdp.config import make_config
+from maxentdp.agent import LAYOUTS, Agent
+from maxentdp.config import MATMUL_PRECISIONS, make_config
 
 SEED_ENVS = ["HalfCheetah-v5", "Swimmer-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5"]
 
@@ -108,9 +108,9 @@ def main() -> None:
     p.add_argument("--env", default="HalfCheetah-v5", help="an env id, or 'all' for the seed's six tasks")
     p.add_argument("--updates", type=int, default=20, help="timed updates after the first (compiling) one")
     p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--layout", default="auto", choices=["auto", "blocked", "flat"],
+    p.add_argument("--layout", default="auto", choices=LAYOUTS,
                    help="the agent's layout of the hot paths (auto: blocked on CPU, flat elsewhere)")
-    p.add_argument("--matmul-precision", default="float32", choices=["float32", "tensorfloat32", "bfloat16"],
+    p.add_argument("--matmul-precision", default="float32", choices=MATMUL_PRECISIONS,
                    help="the agent's --matmul-precision (the reference product stays float32)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()

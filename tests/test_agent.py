@@ -339,6 +339,7 @@ def test_bfloat16_products_round_the_operands_and_stay_close_to_float32():
     a32, a16 = Agent(c32, OBS, ACT), Agent(c16, OBS, ACT)
     st = a32.init(jax.random.PRNGKey(0))
     lines = _dot_lines(a16, st, batch(0))
+
     def bf16_products(lines):     # bf16 operands, float32 results
         return [x for x in lines if "xbf16>, tensor<" in x and x.rstrip().endswith("xf32>")]
 

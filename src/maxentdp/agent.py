@@ -93,6 +93,10 @@ class AgentState:
     step: jax.Array       # number of updates done
 
 
+#: ``Agent(layout=...)`` values.
+LAYOUTS = ("auto", "blocked", "flat")
+
+
 class Agent:
     """Static description of the agent; its methods are pure functions of :class:`AgentState`."""
 
@@ -103,7 +107,7 @@ class Agent:
         ``"flat"`` evaluates each as one big batch with the critics vmapped; ``"auto"`` is ``blocked``
         on a CPU, where it was measured faster, and ``flat`` on accelerators, which want big batches
         (not yet measured: ``benchmarks/update_step.py --layout`` compares them)."""
-        if layout not in ("auto", "blocked", "flat"):
+        if layout not in LAYOUTS:
             raise ValueError(f"layout must be 'auto', 'blocked' or 'flat', not {layout!r}")
         if layout == "auto":
             layout = "blocked" if jax.default_backend() == "cpu" else "flat"

@@ -33,6 +33,10 @@ PAPER_TEMPERATURES = {
 DEFAULT_TEMPERATURE = 0.05
 
 
+#: ``--matmul-precision`` values (``networks.matmul_precision`` says what each computes).
+MATMUL_PRECISIONS = ("float32", "tensorfloat32", "bfloat16")
+
+
 def env_base_name(env_id: str) -> str:
     """``"HalfCheetah-v5" -> "HalfCheetah"``."""
     return env_id.split("/")[-1].rsplit("-v", 1)[0]
@@ -104,7 +108,7 @@ class Config:
                    "would otherwise use TF32), 'tensorfloat32' (TF32 on GPUs that have it; a CPU computes float32) or "
                    "'bfloat16' (operands rounded to bfloat16, float32 accumulation; faster on CPUs with AMX/AVX512-BF16 "
                    "and on GPUs, but QNE's softmax(Q/alpha) amplifies the rounding, see benchmarks/RESULTS.md).",
-        choices=("float32", "tensorfloat32", "bfloat16"))
+        choices=MATMUL_PRECISIONS)
     # --- evaluation, logging, checkpoints -------------------------------------------------------
     eval_every: int = _f(10_000, "Evaluate every this many environment steps (and at the end).")
     eval_episodes: int = _f(10, "Episodes per evaluation.")

@@ -22,10 +22,10 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
+from .config import MATMUL_PRECISIONS
+
 _xavier = jax.nn.initializers.xavier_uniform()
 
-#: ``--matmul-precision`` values: how every matrix product of the networks is computed.
-PRECISIONS = ("float32", "tensorfloat32", "bfloat16")
 _precision = contextvars.ContextVar("maxentdp_matmul_precision", default="float32")
 
 
@@ -40,8 +40,8 @@ def matmul_precision(name: str):
     ``bfloat16`` rounds both operands to bfloat16 (8 mantissa bits) and accumulates in float32, on
     every platform (explicit casts). The agent traces its jitted functions inside this context.
     """
-    if name not in PRECISIONS:
-        raise ValueError(f"matmul precision must be one of {PRECISIONS}, not {name!r}")
+    if name not in MATMUL_PRECISIONS:
+        raise ValueError(f"matmul precision must be one of {MATMUL_PRECISIONS}, not {name!r}")
     token = _precision.set(name)
     try:
         yield
