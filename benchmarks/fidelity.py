@@ -253,6 +253,7 @@ def main() -> None:
     p.add_argument("--qne-reps", type=int, default=16, help="independent draws per triple for QNE's bias")
     p.add_argument("--batch", type=int, default=256, help="batch of the cost measurement")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-cost", action="store_true", help="skip the cost table (it compiles the paper's update)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     fd = Fidelity(a.run_dir, a.states, a.recent, a.seed)
@@ -277,16 +278,21 @@ def main() -> None:
         print(f"{r['K']:5d} {r['rel_err_median']:10.4f} {r['rel_err_mean']:11.4f} {r['rel_rms']:7.4f} {r['rel_bias']:6.3f} "
               f"{r['rel_noise']:6.3f} {r['projection']:6.3f} {r['ess_mean']:7.2f} "
               f"{r['ess_frac']:6.3f} {r['w_max_mean']:6.3f} {r['w_max_p90']:9.3f}", flush=True)
-    cost = fd.cost_table(a.batch)
+    cost = None if a.no_cost else fd.cost_table(a.batch)
+    if cost is not None:
+        _print_cost(cost)
+    if a.json:
+        print(json.dumps({"run_dir": str(a.run_dir), "env": fd.cfg.env, "step": fd.step, "alpha": fd.alpha,
+                          "states": a.states, "logprob": lp, "qne": q, "cost": cost}))
+
+
+def _print_cost(cost: dict) -> None:
     print(f"\ncost at batch {cost['batch']}: paper update {cost['paper_update_ms']:.1f} ms, sampler (T=20) "
           f"{cost['sampler_ms']:.1f} ms")
     for r in cost["logprob"]:
         print(f"  log pi {r['rule']:9s} N={r['N']:3d} T={r['T']:3d}: {r['ms']:7.2f} ms ({100 * r['share']:5.1f} %)")
     for r in cost["qne"]:
         print(f"  QNE K={r['K']:4d}: {r['ms']:7.2f} ms ({100 * r['share']:5.1f} %)")
-    if a.json:
-        print(json.dumps({"run_dir": str(a.run_dir), "env": fd.cfg.env, "step": fd.step, "alpha": fd.alpha,
-                          "states": a.states, "logprob": lp, "qne": q, "cost": cost}))
 
 
 if __name__ == "__main__":
