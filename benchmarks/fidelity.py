@@ -49,7 +49,7 @@ from maxentdp import checkpoint as ckpt
 from maxentdp import diffusion as dfn
 from maxentdp import envs
 from maxentdp import networks as nets
-from maxentdp.agent import Agent
+from maxentdp.learner import Learner
 from maxentdp.config import make_config
 from maxentdp.train import read_run_config
 
@@ -83,7 +83,7 @@ class Fidelity:
         self.obs_dim, self.act_dim = envs.env_dims(env)
         env.close()
         self.cfg = cfg
-        self.agent = Agent(cfg, self.obs_dim, self.act_dim)
+        self.agent = Learner(cfg, self.obs_dim, self.act_dim)
         target = self.agent.init(jax.random.PRNGKey(cfg.seed))
         meta, self.state, host = ckpt.load_latest(Path(run_dir) / "checkpoints", target, with_host=True)
         self.step = int(meta["step"])
@@ -94,7 +94,7 @@ class Fidelity:
         self.replay_act = jnp.asarray(host["replay/action"][idx])
         self.key = jax.random.PRNGKey(seed)
         with nets.matmul_precision("float32"):
-            self.act = jax.jit(self.agent.sample)(self.state.actor, self.obs, jax.random.fold_in(self.key, 1))
+            self.act = jax.jit(self.agent.policy.sample)(self.state.actor, self.obs, jax.random.fold_in(self.key, 1))
         self.alpha = float(jnp.exp(self.state.log_alpha))
 
     # --- log pi --------------------------------------------------------------------------------
@@ -211,10 +211,10 @@ class Fidelity:
         b = random_batch(rng, batch, self.obs_dim, self.act_dim)
         obs, act = jnp.asarray(b["obs"]), jnp.asarray(b["action"])
         actor, key = self.state.actor, jax.random.PRNGKey(0)
-        paper = Agent(make_config("paper", env=self.cfg.env), self.obs_dim, self.act_dim)
+        paper = Learner(make_config("paper", env=self.cfg.env), self.obs_dim, self.act_dim)
         pst = paper.init(jax.random.PRNGKey(0))
         upd_ms = _timed(lambda s, x: paper.update(jax.tree_util.tree_map(jnp.copy, s), x)[1]["ok"], pst, b, reps=5)
-        sample_ms = _timed(jax.jit(paper.sample), actor, obs, key)
+        sample_ms = _timed(jax.jit(paper.policy.sample), actor, obs, key)
         lp, qne = [], []
         for rule, N, T in LOGPROB_GRID:
             ms = _timed(self._logp_fn(N, T, rule), actor, obs, act, key)

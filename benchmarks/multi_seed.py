@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from update_step import random_batch  # noqa: E402
 
 from maxentdp import envs  # noqa: E402
-from maxentdp.agent import Agent  # noqa: E402
+from maxentdp.learner import Learner  # noqa: E402
 from maxentdp.config import make_config  # noqa: E402
 from maxentdp.train import train  # noqa: E402
 
@@ -78,7 +78,7 @@ def main() -> None:
     env = envs.make_env(a.env)
     od, ad = envs.env_dims(env)
     env.close()
-    agent = Agent(cfg, od, ad)
+    agent = Learner(cfg, od, ad)
     c1, u1 = time_updates(agent, 1, cfg.batch_size, od, ad, a.updates)
     cS, uS = time_updates(agent, a.seeds, cfg.batch_size, od, ad, a.updates)
     r = {"env": a.env, "preset": a.preset, "seeds": a.seeds, "device": str(jax.devices()[0].device_kind),

@@ -37,7 +37,7 @@ import optax
 from maxentdp import diffusion as dfn
 from maxentdp import envs
 from maxentdp import networks as nets
-from maxentdp.agent import Agent
+from maxentdp.learner import Learner
 from maxentdp.config import make_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -55,7 +55,7 @@ def _matmul_tf32(x, w):
     return jnp.matmul(_round_tf32(x), _round_tf32(w), precision="highest")
 
 
-def estimates(agent: Agent, st, batch, precision: str):
+def estimates(agent: Learner, st, batch, precision: str):
     """(QNE candidate Q-values (B, K), log pi(a'|s') (B,)) computed with every product at ``precision``."""
     c = agent.cfg
     emulate = precision == "tf32-emulated"
@@ -67,8 +67,8 @@ def estimates(agent: Agent, st, batch, precision: str):
             _, a0 = dfn.qne_candidates(k2, a_t, ab, c.qne_candidates)
             qs = nets.critic_apply_factored(st.critic_target, batch["obs"][:, None, :], a0)
             q = agent.q_reduce(qs, k3)
-            a_next = agent.sample(st.actor, batch["next_obs"], k4)
-            return q, agent.log_prob(st.actor, batch["next_obs"], a_next, k4)
+            a_next = agent.policy.sample(st.actor, batch["next_obs"], k4)
+            return q, agent.policy.log_prob(st.actor, batch["next_obs"], a_next, k4)
 
     original = nets.matmul
     if emulate:
@@ -112,7 +112,7 @@ def tv_distance(q_a, q_b, alpha: float) -> float:
     return float(jnp.mean(0.5 * jnp.sum(jnp.abs(wa - wb), axis=-1)))
 
 
-def update_ms(agent: Agent, st, batch, n: int) -> float:
+def update_ms(agent: Learner, st, batch, n: int) -> float:
     f = jax.jit(agent._update)
     jax.block_until_ready(f(st, batch))
     ts = []
@@ -135,7 +135,7 @@ def main() -> None:
     env = envs.make_env(a.env)
     od, ad = envs.env_dims(env)
     env.close()
-    agents = {pr: Agent(make_config("paper", env=a.env, matmul_precision=pr), od, ad)
+    agents = {pr: Learner(make_config("paper", env=a.env, matmul_precision=pr), od, ad)
               for pr in ("float32", "bfloat16")}
     st = agents["float32"].init(jax.random.PRNGKey(0))
     critic, fit_loss = fit_critics(st.critic_target, od, ad, a.fit_steps)

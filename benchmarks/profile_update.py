@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from maxentdp import envs
-from maxentdp.agent import LAYOUTS, Agent
+from maxentdp.learner import LAYOUTS, Learner
 from maxentdp.config import make_config
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from update_step import random_batch  # noqa: E402
@@ -44,7 +44,7 @@ def main() -> None:
     env = envs.make_env(a.env)
     od, ad = envs.env_dims(env)
     env.close()
-    agent = Agent(cfg, od, ad, layout=a.layout)
+    agent = Learner(cfg, od, ad, layout=a.layout)
     state = agent.init(jax.random.PRNGKey(0))
     batch = random_batch(np.random.default_rng(0), cfg.batch_size, od, ad)
     for _ in range(2):

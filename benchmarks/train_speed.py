@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from maxentdp import envs
-from maxentdp.agent import Agent
+from maxentdp.learner import Learner
 from maxentdp.config import make_config
 from maxentdp.replay import ReplayBuffer, predicted_nbytes
 from maxentdp.train import train
@@ -56,7 +56,7 @@ def memory(a) -> dict:
         for k, v in rb.data.items():
             v[i:i + n] = rng.standard_normal(v[i:i + n].shape, dtype=np.float32) if k != "terminated" else 0.0
     rb.size = a.buffer
-    agent = Agent(cfg, od, ad)
+    agent = Learner(cfg, od, ad)
     st = agent.init(jax.random.PRNGKey(0))
     rss = []
     t = time.time()

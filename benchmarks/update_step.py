@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from maxentdp import envs
-from maxentdp.agent import LAYOUTS, Agent
+from maxentdp.learner import LAYOUTS, Learner
 from maxentdp.config import MATMUL_PRECISIONS, make_config
 
 SEED_ENVS = ["HalfCheetah-v5", "Swimmer-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5"]
@@ -64,7 +64,7 @@ def bench_env(env_id: str, preset: str, updates: int, overrides: dict, rounds_of
     env = envs.make_env(env_id)
     od, ad = envs.env_dims(env)
     env.close()
-    agent = Agent(cfg, od, ad, layout=layout)
+    agent = Learner(cfg, od, ad, layout=layout)
     state = agent.init(jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     batches = [random_batch(rng, cfg.batch_size, od, ad) for _ in range(4)]

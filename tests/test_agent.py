@@ -1,4 +1,4 @@
-"""The agent: critic target, compile-once update, exploration extensions, save/load."""
+"""The learner and its policies: critic target, compile-once update, exploration extensions, save/load."""
 
 import json
 import subprocess
@@ -13,7 +13,7 @@ from flax import serialization
 
 from maxentdp import diffusion as dfn
 from maxentdp import networks as nets
-from maxentdp.agent import RMS, Agent, alpha_loss, soft_target, ucb_select
+from maxentdp.learner import RMS, Learner, alpha_loss, soft_target, ucb_select
 from maxentdp.config import make_config
 
 OBS, ACT = 5, 2
@@ -48,7 +48,7 @@ def test_soft_target_by_hand():
 
 
 def test_update_compiles_once_and_changes_everything():
-    ag = Agent(tiny(auto_alpha=True, rnd=True), OBS, ACT)
+    ag = Learner(tiny(auto_alpha=True, rnd=True), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
     a0 = jax.tree_util.tree_map(np.asarray, st.actor)
     c0 = jax.tree_util.tree_map(np.asarray, st.critic)
@@ -60,12 +60,13 @@ def test_update_compiles_once_and_changes_everything():
     assert not np.allclose(a0["main"][0]["kernel"], st.actor["main"][0]["kernel"])
     assert not np.allclose(c0[0]["kernel"], st.critic[0]["kernel"])
     assert float(st.log_alpha) != la0
-    assert set(ag.metric_names()) == set(m) - {"ok"}
+    assert list(ag.metric_names) == [k for k in m if k != "ok"]      # the update's order, once
+    assert ag.trace_count == 1
 
 
 def test_update_target_uses_min_of_two_target_critics():
     # Make critic 1's target output much larger than critic 0's: the critic target must follow the min.
-    ag = Agent(tiny(entropy_backup=False), OBS, ACT)
+    ag = Learner(tiny(entropy_backup=False), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(1))
     tgt = jax.tree_util.tree_map(lambda x: x, st.critic_target)
     tgt[-1]["bias"] = tgt[-1]["bias"].at[0, 0].set(100.0).at[1, 0].set(-100.0)
@@ -88,20 +89,20 @@ def test_ucb_select_by_hand():
 
 def test_ucb_zero_is_the_baseline_and_positive_picks_the_best_candidate():
     obs = jnp.asarray(np.random.default_rng(0).normal(size=OBS), jnp.float32)
-    base = Agent(tiny(), OBS, ACT)
+    base = Learner(tiny(), OBS, ACT)
     st = base.init(jax.random.PRNGKey(0))
     _, a_base, info = base.act(st, obs)
     assert info == {}
     k = jax.random.split(st.key)[1]
-    np.testing.assert_array_equal(a_base, base.sample(st.actor, obs[None], k)[0])
-    zero = Agent(tiny(ucb_coef=0.0, critics=2), OBS, ACT)
+    np.testing.assert_array_equal(a_base, base.policy.sample(st.actor, obs[None], k)[0])
+    zero = Learner(tiny(ucb_coef=0.0, critics=2), OBS, ACT)
     np.testing.assert_array_equal(zero.act(st, obs)[1], a_base)
 
-    ucb = Agent(tiny(ucb_coef=0.7, ucb_candidates=6, critics=5), OBS, ACT)
+    ucb = Learner(tiny(ucb_coef=0.7, ucb_candidates=6, critics=5), OBS, ACT)
     st5 = ucb.init(jax.random.PRNGKey(0))
     _, a, info = ucb.act(st5, obs)
     k = jax.random.split(st5.key)[1]
-    cands = ucb.sample(st5.actor, jnp.broadcast_to(obs, (6, OBS)), k)
+    cands = ucb.policy.sample(st5.actor, jnp.broadcast_to(obs, (6, OBS)), k)
     qs = nets.critic_apply(st5.critic, jnp.broadcast_to(obs, (6, OBS)), cands)
     score = qs.mean(0) + 0.7 * qs.std(0)
     np.testing.assert_allclose(a, cands[int(jnp.argmax(score))], atol=1e-6)
@@ -150,7 +151,7 @@ def test_rms_update_matches_numpy():
 
 
 def test_rnd_bonus_falls_on_seen_observations_and_target_is_fixed():
-    ag = Agent(tiny(rnd=True, rnd_norm="none", rnd_lr=1e-3), OBS, ACT)
+    ag = Learner(tiny(rnd=True, rnd_norm="none", rnd_lr=1e-3), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
     rs = st.rnd
     tgt0 = jax.tree_util.tree_map(np.asarray, rs.target)
@@ -170,7 +171,7 @@ def test_rnd_bonus_falls_on_seen_observations_and_target_is_fixed():
 
 
 def test_rnd_std_normalisation_divides_by_running_std():
-    ag = Agent(tiny(rnd=True, rnd_norm="std"), OBS, ACT)
+    ag = Learner(tiny(rnd=True, rnd_norm="std"), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
     obs = jnp.asarray(np.random.default_rng(1).normal(size=(32, OBS)), jnp.float32)
     new, bonus, m = ag._rnd_step(st.rnd, obs)
@@ -183,8 +184,8 @@ SAVE_LOAD = textwrap.dedent("""
     from flax import serialization
     sys.path.insert(0, {tests!r})
     from test_agent import tiny, batch, OBS, ACT
-    from maxentdp.agent import Agent
-    ag = Agent(tiny(auto_alpha=True, rnd=True), OBS, ACT)
+    from maxentdp.learner import Learner
+    ag = Learner(tiny(auto_alpha=True, rnd=True), OBS, ACT)
     st = serialization.from_bytes(ag.init(jax.random.PRNGKey(9)), open({path!r}, 'rb').read())
     _, a, _ = ag.act(st, jax.numpy.ones(OBS))
     st, m = ag.update(st, batch(7))
@@ -194,7 +195,7 @@ SAVE_LOAD = textwrap.dedent("""
 
 
 def test_save_load_in_a_fresh_process_gives_the_same_action_and_update(tmp_path):
-    ag = Agent(tiny(auto_alpha=True, rnd=True), OBS, ACT)
+    ag = Learner(tiny(auto_alpha=True, rnd=True), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
     for i in range(3):
         st, _ = ag.update(st, batch(i))
@@ -213,14 +214,14 @@ def test_save_load_in_a_fresh_process_gives_the_same_action_and_update(tmp_path)
 
 
 def test_chunked_logprob_equals_the_unchunked_reference():
-    ag = Agent(tiny(logprob_samples=5, logprob_steps=6), OBS, ACT)
+    ag = Learner(tiny(logprob_samples=5, logprob_steps=6), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(7, OBS)), jnp.float32)
     a = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (7, ACT)), jnp.float32)
-    ag.chunk_logprob = True
-    fast = ag.log_prob(st.actor, obs, a, jax.random.PRNGKey(2))
-    ag.chunk_logprob = False
-    plain = ag.log_prob(st.actor, obs, a, jax.random.PRNGKey(2))
+    ag.policy.chunk_logprob = True
+    fast = ag.policy.log_prob(st.actor, obs, a, jax.random.PRNGKey(2))
+    ag.policy.chunk_logprob = False
+    plain = ag.policy.log_prob(st.actor, obs, a, jax.random.PRNGKey(2))
     # and both against the literal reference: concat-input network and the same noise
     ref = dfn.log_prob(lambda x, l: nets.noise_apply(st.actor, obs[:, None, :], x, l),
                        jax.random.PRNGKey(2), a, 5, 6, "paper")
@@ -233,9 +234,10 @@ def test_blocked_and_flat_layouts_make_the_same_update(extra):
     # The CPU layout (log-probability per grid step, QNE in blocks of candidates, critics one after the
     # other) against the accelerator layout (one batch each, critics vmapped): same state, batch and key.
     c = tiny(qne_candidates=1024, logprob_samples=4, logprob_steps=5, batch_size=16, **extra)
-    blocked, flat = Agent(c, OBS, ACT, layout="blocked"), Agent(c, OBS, ACT, layout="flat")
-    assert blocked.qne_chunk(16, 1024) == 8 and flat.qne_chunk(16, 1024) == 16   # two blocks of 8 states
-    assert blocked.loop_critics and blocked.chunk_logprob and not (flat.loop_critics or flat.chunk_logprob)
+    blocked, flat = Learner(c, OBS, ACT, layout="blocked"), Learner(c, OBS, ACT, layout="flat")
+    assert blocked.policy.qne_chunk(16, 1024) == 8 and flat.policy.qne_chunk(16, 1024) == 16   # two blocks of 8
+    assert blocked.loop_critics and blocked.policy.chunk_logprob and blocked.policy.loop_critics
+    assert not (flat.loop_critics or flat.policy.chunk_logprob or flat.policy.loop_critics)
     st = blocked.init(jax.random.PRNGKey(0))
     b = batch(3)
     s1, m1 = jax.jit(blocked._update)(st, b)
@@ -249,7 +251,7 @@ def test_blocked_and_flat_layouts_make_the_same_update(extra):
 def test_seeds_mapped_one_after_the_other_equal_the_vmapped_seeds():
     # update_many / act_many: lax.map over the seed axis (blocked layout) against vmap (flat layout).
     c = tiny(critics=3, ucb_coef=0.1)
-    blocked, flat = Agent(c, OBS, ACT, layout="blocked"), Agent(c, OBS, ACT, layout="flat")
+    blocked, flat = Learner(c, OBS, ACT, layout="blocked"), Learner(c, OBS, ACT, layout="flat")
     states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[blocked.init(jax.random.PRNGKey(i)) for i in (0, 5)])
     b = {k: np.stack([v, v[::-1]]) for k, v in batch(1).items()}
     s1, m1 = blocked.update_many(jax.tree_util.tree_map(jnp.copy, states), b)
@@ -265,29 +267,29 @@ def test_seeds_mapped_one_after_the_other_equal_the_vmapped_seeds():
 
 def test_unknown_layout_is_refused():
     with pytest.raises(ValueError, match="layout"):
-        Agent(tiny(), OBS, ACT, layout="sideways")
+        Learner(tiny(), OBS, ACT, layout="sideways")
 
 
 def test_fast_sampler_equals_the_reference_network():
-    ag = Agent(tiny(), OBS, ACT)
+    ag = Learner(tiny(), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(9, OBS)), jnp.float32)
     T = ag.cfg.diffusion_steps
     ls = dfn.sampler_logsnr(T)
     ref = dfn.ddpm_sample(lambda x, i: nets.noise_apply(st.actor, obs, x, jnp.full(x.shape[:-1], ls[i])),
                           jax.random.PRNGKey(4), (9, ACT), T)
-    np.testing.assert_allclose(ag.sample(st.actor, obs, jax.random.PRNGKey(4)), ref, atol=1e-5)
+    np.testing.assert_allclose(ag.policy.sample(st.actor, obs, jax.random.PRNGKey(4)), ref, atol=1e-5)
 
 
 @pytest.mark.parametrize("K", [16, 2048])   # 2048 candidates -> blocks of 4 states (the chunked path)
 def test_qne_fast_path_equals_reference(K):
-    ag = Agent(tiny(qne_candidates=K), OBS, ACT)
-    assert (ag.qne_chunk(16, K) < 16) == (K == 2048)
+    ag = Learner(tiny(qne_candidates=K), OBS, ACT)
+    assert (ag.policy.qne_chunk(16, K) < 16) == (K == 2048)
     st = ag.init(jax.random.PRNGKey(0))
     b = batch(1)
     obs, act = jnp.asarray(b["obs"]), jnp.asarray(b["action"])
     a_t, ab, _ = dfn.noise_actions(jax.random.PRNGKey(5), act)
-    fast, _ = ag._actor_target(st.critic_target, obs, a_t, ab, 0.05, jax.random.PRNGKey(6), jax.random.PRNGKey(7))
+    fast, _ = ag.policy.actor_target(st.critic_target, obs, a_t, ab, 0.05, jax.random.PRNGKey(6), jax.random.PRNGKey(7))
     eps_k, a0 = dfn.qne_candidates(jax.random.PRNGKey(6), a_t, ab, K)
     q = nets.critic_apply(st.critic_target, obs[:, None, :], a0).min(axis=0)
     ref, _ = dfn.qne_target(q, eps_k, 0.05)
@@ -295,26 +297,25 @@ def test_qne_fast_path_equals_reference(K):
 
 
 def test_sac_policy_density_and_update():
-    from maxentdp.agent import make_agent
-    from maxentdp.sac import SACAgent
-    ag = make_agent(tiny(algo="sac"), OBS, ACT)
-    assert isinstance(ag, SACAgent) and ag.cfg.auto_alpha      # SAC always tunes its temperature
+    from maxentdp.policies.gaussian import GaussianPolicy
+    ag = Learner(tiny(algo="sac"), OBS, ACT)
+    assert isinstance(ag.policy, GaussianPolicy) and ag.cfg.auto_alpha      # SAC always tunes its temperature
     st = ag.init(jax.random.PRNGKey(0))
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(64, OBS)), jnp.float32)
-    a, logp = ag.rsample(st.actor, obs, jax.random.PRNGKey(1))
+    a, logp = ag.policy.rsample(st.actor, obs, jax.random.PRNGKey(1))
     assert float(jnp.max(jnp.abs(a))) < 1.0
     # the change-of-variables density of the sample equals the density evaluated at the action
-    np.testing.assert_allclose(ag.log_prob(st.actor, obs, a, None), logp, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(ag.policy.log_prob(st.actor, obs, a, None), logp, rtol=1e-3, atol=1e-3)
     # and integrates to one: a 1-d check on a grid for one state
-    ag1 = make_agent(tiny(algo="sac"), OBS, 1)
+    ag1 = Learner(tiny(algo="sac"), OBS, 1)
     st1 = ag1.init(jax.random.PRNGKey(2))
     grid = jnp.linspace(-0.9999, 0.9999, 20001)[:, None]
-    dens = jnp.exp(ag1.log_prob(st1.actor, jnp.broadcast_to(obs[0], (20001, OBS)), grid, None))
+    dens = jnp.exp(ag1.policy.log_prob(st1.actor, jnp.broadcast_to(obs[0], (20001, OBS)), grid, None))
     assert abs(float(jnp.trapezoid(dens, grid[:, 0])) - 1.0) < 0.01
     for i in range(3):
         st, m = ag.update(st, batch(i))
     assert ag.trace_count == 1 and bool(m["ok"])
-    assert set(ag.metric_names()) == set(m) - {"ok"}
+    assert list(ag.metric_names) == [k for k in m if k != "ok"]
 
 
 def _dot_lines(agent, st, b):
@@ -328,7 +329,7 @@ def test_every_product_of_the_update_carries_the_configured_precision(precision,
     # float32 (the default) must be *asked for*: JAX's default precision computes float32 products with
     # TF32 on recent NVIDIA GPUs. The lowered update is the same program on every platform, so this CPU
     # test checks what a GPU would be told, backward passes included.
-    ag = Agent(tiny(auto_alpha=True, critics=3, matmul_precision=precision), OBS, ACT)
+    ag = Learner(tiny(auto_alpha=True, critics=3, matmul_precision=precision), OBS, ACT)
     lines = _dot_lines(ag, ag.init(jax.random.PRNGKey(0)), batch(0))
     assert len(lines) > 20
     assert all(marker in line for line in lines), [x for x in lines if marker not in x][:3]
@@ -336,7 +337,7 @@ def test_every_product_of_the_update_carries_the_configured_precision(precision,
 
 def test_bfloat16_products_round_the_operands_and_stay_close_to_float32():
     c32, c16 = tiny(), tiny(matmul_precision="bfloat16")
-    a32, a16 = Agent(c32, OBS, ACT), Agent(c16, OBS, ACT)
+    a32, a16 = Learner(c32, OBS, ACT), Learner(c16, OBS, ACT)
     st = a32.init(jax.random.PRNGKey(0))
     lines = _dot_lines(a16, st, batch(0))
 
@@ -344,8 +345,7 @@ def test_bfloat16_products_round_the_operands_and_stay_close_to_float32():
         return [x for x in lines if "xbf16>, tensor<" in x and x.rstrip().endswith("xf32>")]
 
     assert bf16_products(lines), lines[:3]
-    from maxentdp.agent import make_agent   # the SAC baseline goes through the same products
-    sac = make_agent(tiny(algo="sac", matmul_precision="bfloat16"), OBS, ACT)
+    sac = Learner(tiny(algo="sac", matmul_precision="bfloat16"), OBS, ACT)   # the SAC baseline: the same products
     assert bf16_products(_dot_lines(sac, sac.init(jax.random.PRNGKey(0)), batch(0)))
     b = batch(0)
     s32, m32 = jax.jit(a32._update)(st, b)

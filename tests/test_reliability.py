@@ -103,8 +103,8 @@ def cfg(env, **kw):
 
 
 def assert_checkpoints_finite(rd):
-    from maxentdp.agent import Agent
-    ag = Agent(cfg("Good-v0"), 3, 2)
+    from maxentdp.learner import Learner
+    ag = Learner(cfg("Good-v0"), 3, 2)
     for path in ckpt.list_checkpoints(rd / "checkpoints"):
         _, st, _ = ckpt._load_one(path, ag.init(jax.random.PRNGKey(0)), with_host=False)
         assert bool(ag.all_finite(st)), path
@@ -132,9 +132,9 @@ def test_overflowing_loss_stops_within_one_update_and_no_bad_checkpoint(tmp_path
 
 
 def test_nonfinite_report_names_the_ensemble_member():
-    from maxentdp.agent import Agent
+    from maxentdp.learner import Learner
     from maxentdp.train import _nonfinite_report
-    ag = Agent(cfg("Good-v0", critics=3), 3, 2)
+    ag = Learner(cfg("Good-v0", critics=3), 3, 2)
     st = ag.init(jax.random.PRNGKey(0))
     crit = jax.tree_util.tree_map(lambda x: x, st.critic)
     crit[1]["kernel"] = crit[1]["kernel"].at[2, 0, 0].set(jnp.nan)

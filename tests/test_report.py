@@ -1,20 +1,20 @@
 """`maxentdp report` on synthetic run directories with known numbers: table, CSV, figures, safety, CLI."""
 
 import csv
+import functools
 import json
 import math
 import shutil
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from scipy.stats import trim_mean
 
-from maxentdp.agent import Agent
 from maxentdp.cli import main
 from maxentdp.config import Config
 from maxentdp.errors import ConfigError, RunDirError
+from maxentdp.learner import Learner
 from maxentdp.logger import EVAL_COLUMNS
 from maxentdp.report import REPORT_MARKER, build_report, collect_runs, variant_label, variant_name
 
@@ -22,10 +22,11 @@ FIXTURE = Path(__file__).parent / "fixtures" / "run_v1"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
+@functools.lru_cache(maxsize=None)
 def columns(cfg: Config) -> list:
-    """The exact column layout `maxentdp train` writes for this configuration."""
-    cols = Agent.metric_names(SimpleNamespace(cfg=cfg)) + ["train/episode_return", "train/episode_length",
-                                                          "train/episodes"]
+    """The exact column layout `maxentdp train` writes for this configuration (the update's metric names
+    are read off the learner, as `maxentdp train` does; the dimensions do not change them)."""
+    cols = [*Learner(cfg, 3, 1).metric_names, "train/episode_return", "train/episode_length", "train/episodes"]
     if cfg.ucb_coef > 0:
         cols += ["explore/ucb_bonus", "explore/q_std"]
     return ["step", *cols, *EVAL_COLUMNS]

@@ -2,7 +2,7 @@
 
 A checkpoint is a directory ``checkpoints/step_000012345/`` with
 
-* ``agent.msgpack`` - the whole :class:`~maxentdp.agent.AgentState` (flax.serialization msgpack),
+* ``agent.msgpack`` - the whole :class:`~maxentdp.learner.AgentState` (flax.serialization msgpack),
 * ``host.npz``     - replay buffer and environment physics state (numpy, no pickle),
 * ``meta.json``    - format and package version, step, host RNG and counters, SHA-256 of both files.
 

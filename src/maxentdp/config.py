@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 from .errors import ConfigError
+from .policies import POLICIES
 
 
 def _f(default, help: str, structural: bool = False, **kw):
@@ -50,6 +51,13 @@ def paper_temperature(env_id: str) -> Optional[float]:
     return PAPER_TEMPERATURES.get(env_base_name(env_id))
 
 
+def reference_temperature(cfg: "Config") -> float:
+    """What the metric ``temperature/alpha_ratio`` divides alpha by: the paper's temperature of
+    ``cfg.env``, else the configured one."""
+    t = paper_temperature(cfg.env)
+    return float(t if t is not None else cfg.resolved_temperature)
+
+
 @dataclass(frozen=True)
 class Config:
     # --- run --------------------------------------------------------------------------------
@@ -59,7 +67,7 @@ class Config:
     start_steps: int = _f(10_000, "Uniformly random warm-up steps before learning starts.")
     algo: str = _f("maxentdp", "Algorithm: 'maxentdp' (diffusion policy) or 'sac' (tanh-Gaussian SAC baseline with "
                                "automatic temperature, the same critics, replay, RND and UCB).", True,
-                   choices=("maxentdp", "sac"))
+                   choices=tuple(POLICIES))
     # --- optimisation ---------------------------------------------------------------------------
     batch_size: int = _f(256, "Replay minibatch size of every update.")
     updates_per_step: int = _f(1, "Gradient updates per environment step after warm-up (update-to-data ratio; the paper uses 1).")

@@ -23,9 +23,9 @@ from . import __version__
 from . import checkpoint as ckpt
 from . import envs
 from . import rundir
-from .agent import Agent, AgentState, make_agent
-from .config import MAX_SEED, RESUME_SAFE, Config, structural_fields, validate
+from .config import MAX_SEED, RESUME_SAFE, Config, reference_temperature, structural_fields, validate
 from .errors import CheckpointError, ConfigError, EnvError, EnvFailure, NonFiniteError, RunDirError
+from .learner import AgentState, Learner
 from .logger import EVAL_COLUMNS, MetricsLogger
 from .replay import ReplayBuffer, predicted_nbytes
 
@@ -151,7 +151,7 @@ def _nonfinite_report(m: dict, state: AgentState) -> str:
     return ", ".join(bad[:8]) or "an unknown quantity"
 
 
-def evaluate(agent: Agent, state: AgentState, env, episodes: int, seed: int, step: int,
+def evaluate(agent: Learner, state: AgentState, env, episodes: int, seed: int, step: int,
              on_frame=None, should_stop=None) -> tuple[float, float, float] | None:
     """``episodes`` episodes with best-of-C actions (docs/algorithm.md §10); fixed seeds: never perturbs training.
 
@@ -338,7 +338,7 @@ def _train(cfg, run_dir, resume, overrides, overwrite, progress, quiet, sync_tim
               f"replay {cfg.buffer_size} transitions = {S * nbytes / 2**20:.1f} MiB | device "
               f"{jax.devices()[0].platform}{prec} | run dir {parent if parent is not None else dirs[0]}", file=sys.stderr)
 
-    agent = make_agent(cfg, obs_dim, act_dim)
+    agent = Learner(cfg, obs_dim, act_dim, alpha_ref=reference_temperature(cfg))
     states = [agent.init(jax.random.PRNGKey(s.cfg.seed)) for s in seats]
     if resume:
         states = [_resume_seat(s, st, quiet) for s, st in zip(seats, states)]
@@ -357,7 +357,7 @@ def _train(cfg, run_dir, resume, overrides, overwrite, progress, quiet, sync_tim
         parent.mkdir(parents=True, exist_ok=True)
         rundir.write_atomic(parent / SEED_GROUP_MARKER, json.dumps({"seeds": [s.cfg.seed for s in seats],
                                                                     "env": cfg.env}, indent=1))
-    columns = agent.metric_names() + ["train/episode_return", "train/episode_length", "train/episodes"]
+    columns = [*agent.metric_names, "train/episode_return", "train/episode_length", "train/episodes"]
     if cfg.ucb_coef > 0:
         columns += ["explore/ucb_bonus", "explore/q_std"]
     for s in seats:
@@ -665,7 +665,7 @@ def evaluate_run(run_dir: Path, episodes: int | None = None, candidates: int | N
         video = _video().check_output(video)
     env = envs.make_env(cfg.env) if video is None else _video().make_render_env(cfg.env)
     obs_dim, act_dim = envs.env_dims(env)
-    agent = make_agent(cfg, obs_dim, act_dim)
+    agent = Learner(cfg, obs_dim, act_dim)
     target = agent.init(jax.random.PRNGKey(cfg.seed))
     root = Path(run_dir) / rundir.CHECKPOINTS_DIR
     if not ckpt.list_checkpoints(root):

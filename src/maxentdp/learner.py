@@ -1,15 +1,20 @@
-"""The MaxEntDP agent: one state pytree and pure, compiled functions of it.
+"""The learner: one state pytree and pure, compiled functions of it, for any policy of ``policies``.
 
-``Agent(cfg, obs_dim, act_dim)`` holds only static things (the configuration, the optimisers);
-everything that changes lives in :class:`AgentState`. ``init``, ``update``, ``act`` and
-``act_eval`` are pure functions of that state, jitted once. ``update`` has no host
-synchronisation and can be ``vmap``-ed over seeds.
+``Learner(cfg, obs_dim, act_dim)`` holds only static things (the configuration, the policy of
+``cfg.algo``, the optimisers); everything that changes lives in :class:`AgentState`. ``init``,
+``update``, ``act`` and ``act_eval`` are pure functions of that state, jitted once. ``update`` has no
+host synchronisation and can be ``vmap``-ed over seeds. The learner owns what every policy shares: the
+critic ensemble and its targets, the soft critic target, the temperature, RND, UCB acting and the
+finiteness checks (docs/algorithm.md); the policy supplies sampling, log pi, the actor loss and the
+evaluation action (the interface is documented in ``maxentdp.policies``).
 """
 
 from __future__ import annotations
 
 import functools
+import importlib
 import math
+from collections import OrderedDict
 from typing import Any, Optional
 
 import flax.struct
@@ -17,13 +22,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from . import diffusion as dfn
 from . import networks as nets
-from .config import Config, paper_temperature
+from . import policies
+from .config import Config
 
 
 def soft_target(reward, terminated, q_next, logp_next, alpha, gamma: float, entropy_backup: bool = True):
-    """SPEC §2: ``y = r + gamma (1 - terminated) (Qbar(s', a') - alpha log pi(a'|s'))``.
+    """The soft backup ``y = r + gamma (1 - terminated) (Qbar(s', a') - alpha log pi(a'|s'))``.
 
     Only a true termination stops bootstrapping; a time-limit truncation is stored as
     ``terminated = 0`` and bootstraps.
@@ -33,7 +38,7 @@ def soft_target(reward, terminated, q_next, logp_next, alpha, gamma: float, entr
 
 
 def alpha_loss(log_alpha, logp, target_entropy: float):
-    """Seed Eq. 8: ``J(alpha) = E[-alpha (log pi(a|s) + H_target)]``, with log pi held fixed.
+    """``J(alpha) = E[-alpha (log pi(a|s) + H_target)]`` with log pi held fixed (Haarnoja et al. 2018).
 
     d J / d log_alpha = -alpha * mean(log pi + H_target): when the entropy -log pi is below the
     target the gradient is negative, so descending it raises alpha.
@@ -81,7 +86,9 @@ class RNDState:
 
 @flax.struct.dataclass
 class AgentState:
-    actor: Any            # noise-network parameters
+    """Everything that changes; its field names are the checkpoint format (``agent.msgpack``)."""
+
+    actor: Any            # policy parameters
     actor_opt: Any
     critic: Any           # ensemble parameters, leading axis E
     critic_opt: Any
@@ -93,20 +100,34 @@ class AgentState:
     step: jax.Array       # number of updates done
 
 
-#: ``Agent(layout=...)`` values.
+def policy_class(algo: str) -> type:
+    """The policy class of ``algo``, a key of ``policies.POLICIES`` (imported here, on first use)."""
+    try:
+        module, name = policies.POLICIES[algo].split(":")
+    except KeyError:
+        raise ValueError(f"unknown algorithm {algo!r}: choose from {', '.join(policies.POLICIES)}") from None
+    return getattr(importlib.import_module(f"{policies.__name__}.{module}"), name)
+
+
+#: ``Learner(layout=...)`` values.
 LAYOUTS = ("auto", "blocked", "flat")
 
 
-class Agent:
-    """Static description of the agent; its methods are pure functions of :class:`AgentState`."""
+class Learner:
+    """Static description of the learner; its methods are pure functions of :class:`AgentState`."""
 
-    def __init__(self, cfg: Config, obs_dim: int, act_dim: int, layout: str = "auto"):
+    def __init__(self, cfg: Config, obs_dim: int, act_dim: int, layout: str = "auto",
+                 alpha_ref: Optional[float] = None):
         """``layout`` picks how the hot paths are laid out, never what they compute (tests check both):
         ``"blocked"`` evaluates the log-probability one grid step at a time and QNE in blocks of ~8k
         candidate rows (activations stay in cache) and applies the critics one after the other;
         ``"flat"`` evaluates each as one big batch with the critics vmapped; ``"auto"`` is ``blocked``
         on a CPU, where it was measured faster, and ``flat`` on accelerators, which want big batches
-        (not yet measured: ``benchmarks/update_step.py --layout`` compares them)."""
+        (not yet measured: ``benchmarks/update_step.py --layout`` compares them).
+
+        ``alpha_ref`` is the reference temperature that the metric ``temperature/alpha_ratio`` divides
+        by (training passes ``config.reference_temperature``); by default the configured temperature.
+        """
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be 'auto', 'blocked' or 'flat', not {layout!r}")
         if layout == "auto":
@@ -115,15 +136,15 @@ class Agent:
         self.cfg = cfg.resolved()
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         c = self.cfg
+        self.policy = policy_class(c.algo)(c, self.obs_dim, self.act_dim, layout)
         self.actor_tx = optax.adam(optax.cosine_decay_schedule(c.actor_lr, c.actor_lr_decay_steps))
         self.critic_tx = optax.adam(c.critic_lr)
         self.alpha_tx = optax.adam(c.alpha_lr)
         self.rnd_tx = optax.adam(c.rnd_lr)
         self.target_entropy = float(-act_dim if c.target_entropy is None else c.target_entropy)
-        ref = paper_temperature(c.env)
-        self.alpha_ref = float(ref if ref is not None else c.temperature)
+        self.alpha_ref = float(c.temperature if alpha_ref is None else alpha_ref)
         self.trace_count = 0
-        self.chunk_logprob = self.chunk_qne = self.loop_critics = layout == "blocked"
+        self.loop_critics = layout == "blocked"
         # Traced inside the configured matmul precision (networks.matmul_precision; float32 by default).
         self._update = self._at_precision(self._update)
         self._act = self._at_precision(self._act)
@@ -151,11 +172,31 @@ class Agent:
 
         return traced
 
+    @functools.cached_property
+    def metric_names(self) -> tuple[str, ...]:
+        """Names of the metrics ``update`` returns, in its order (documented in docs/metrics.md).
+
+        Read off the update itself by tracing it on abstract inputs (``jax.eval_shape``; nothing is
+        computed and ``trace_count``, which counts the update's compilations, is left as it was).
+        """
+        n = self.trace_count
+        state = jax.eval_shape(self._init, jax.random.PRNGKey(0))
+        B, f32 = self.cfg.batch_size, jnp.float32
+        batch = {"obs": jax.ShapeDtypeStruct((B, self.obs_dim), f32),
+                 "action": jax.ShapeDtypeStruct((B, self.act_dim), f32),
+                 "reward": jax.ShapeDtypeStruct((B,), f32),
+                 "next_obs": jax.ShapeDtypeStruct((B, self.obs_dim), f32),
+                 "terminated": jax.ShapeDtypeStruct((B,), f32)}
+        # a fresh function, so that this trace is not the jitted update's (whose compilations are counted)
+        _, m = jax.eval_shape(lambda s, b: self._update(s, b), state, batch)
+        self.trace_count = n
+        return tuple(k for k in m if k != "ok")
+
     # ----------------------------------------------------------------------------------------
     def _init(self, key) -> AgentState:
         c = self.cfg
         ka, kc, kr, kt, key = jax.random.split(key, 5)
-        actor = self.init_actor(ka)
+        actor = self.policy.init(ka)
         critic = nets.critic_init(kc, c.critics, self.obs_dim, self.act_dim, c.critic_hidden)
         log_alpha = jnp.asarray(math.log(c.temperature), jnp.float32)
         rnd = None
@@ -168,65 +209,8 @@ class Agent:
                           alpha_opt=self.alpha_tx.init(log_alpha), rnd=rnd, key=key,
                           step=jnp.zeros((), jnp.int32))
 
-    # ----------------------------------------------------------------------------------------
-    # Policy pieces (factored fast path; equal to the reference networks, see tests). A different
-    # policy class (``maxentdp.sac``) overrides init_actor, sample, next_action_logp, actor_step.
-    def init_actor(self, key):
-        c = self.cfg
-        return nets.noise_init(key, self.obs_dim, self.act_dim, c.actor_hidden, c.time_hidden, c.fourier_features)
-
-    def next_action_logp(self, actor, nobs, k_next, k_lp, need_lp: bool):
-        """a' ~ pi(.|s') by the sampler and, when needed, log pi(a'|s') by seed Eq. 7."""
-        a_next = self.sample(actor, nobs, k_next)
-        logp = self.log_prob(actor, nobs, a_next, k_lp) if need_lp else jnp.zeros(nobs.shape[:-1])
-        return a_next, logp
-
-    def actor_step(self, st, obs, act, alpha, k_noise, k_cand, k_sub):
-        """Q-weighted noise estimation with the target critics (SPEC §3): (actor, opt, loss, w_max)."""
-        a_t, ab, _ = dfn.noise_actions(k_noise, act)
-        eps_star, am = self._actor_target(st.critic_target, obs, a_t, ab, alpha, k_cand, k_sub)
-        logsnr = dfn.logsnr_from_alpha_bar(ab[..., 0])
-
-        def actor_loss(p):
-            pred = nets.noise_apply_factored(p, obs, a_t, logsnr)
-            return jnp.mean((pred - eps_star) ** 2)
-
-        aloss, agrad = jax.value_and_grad(actor_loss)(st.actor)
-        aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor)
-        return optax.apply_updates(st.actor, aupd), actor_opt, aloss, am["w_max"]
-
-    def sample(self, actor, obs, key):
-        """a ~ pi(.|s) by DDPM with x0 clipping. obs (B, S) -> (B, d)."""
-        T, d = self.cfg.diffusion_steps, self.act_dim
-        h_obs = nets.noise_obs_features(actor, obs, d)                          # (B, H)
-        h_t = nets.noise_time_features(actor, dfn.sampler_logsnr(T), d)         # (T, H)
-        return dfn.ddpm_sample(lambda x, i: nets.noise_head(actor, h_obs + h_t[i], x),
-                               key, (*obs.shape[:-1], d), T)
-
-    def log_prob(self, actor, obs, a, key):
-        """log pi(a|s) by seed Eq. 7. obs (B, S), a (B, d) -> (B,).
-
-        The observation part of the first layer is computed once and the time part once per grid step;
-        the blocked layout runs the grid steps one at a time (the (B*N, H) activations stay in cache).
-        """
-        c, d = self.cfg, self.act_dim
-        h_obs = nets.noise_obs_features(actor, obs, d)[..., None, :]           # (B, 1, H)
-
-        def eps_fn(a_t, logsnr):                                                # (B, N, d), ()
-            return nets.noise_head(actor, h_obs + nets.noise_time_features(actor, logsnr, d), a_t)
-
-        return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule,
-                            map_steps=self.chunk_logprob)
-
-    def qne_chunk(self, B: int, K: int) -> int:
-        """States per block of the QNE critic evaluation: the largest divisor of B with <= 8192 rows."""
-        if not self.chunk_qne:
-            return B
-        target = max(1, 8192 // K)
-        return max(d for d in range(1, min(B, target) + 1) if B % d == 0)
-
     def q_reduce(self, qs, key):
-        """The ensemble rule of the critic target and the QNE weights: min over a random subset."""
+        """The ensemble rule of the critic target: min over a random subset of ``critic_subset`` critics."""
         return nets.q_min_subset(qs, key, self.cfg.critic_subset)
 
     # ----------------------------------------------------------------------------------------
@@ -251,22 +235,28 @@ class Agent:
                             "explore/rnd_loss": loss}
 
     def _update(self, st: AgentState, batch: dict):
-        """One gradient step of every component on one replay batch (SPEC §2-4, seed §4)."""
+        """One gradient step of every component on one replay batch: RND, critics, actor, temperature.
+
+        Returns the new state and an ordered dict of named scalars (train/*, the policy's, temperature/*,
+        explore/*) with ``ok``: every metric and every new parameter finite.
+        """
         self.trace_count += 1  # runs only while tracing: counts compilations
-        c = self.cfg
+        c, pi = self.cfg, self.policy
         key, k_next, k_lp, k_sub, k_noise, k_cand, k_sub2 = jax.random.split(st.key, 7)
         obs, act, rew, nobs = batch["obs"], batch["action"], batch["reward"], batch["next_obs"]
         alpha = jnp.exp(st.log_alpha)
-        m = {}
 
-        rnd = st.rnd
+        rnd, rnd_m = st.rnd, {}
         if c.rnd:
-            rnd, bonus, rm = self._rnd_step(st.rnd, nobs)
+            rnd, bonus, rnd_m = self._rnd_step(st.rnd, nobs)
             rew = rew + c.rnd_coef * bonus
-            m.update(rm)
 
         # --- critic target: y = r + gamma mask (min_j Qbar_j(s', a') - alpha log pi(a'|s')) -----
-        a_next, logp = self.next_action_logp(st.actor, nobs, k_next, k_lp, c.entropy_backup or c.auto_alpha)
+        if c.entropy_backup or c.auto_alpha:
+            a_next, logp = pi.sample_logp(st.actor, nobs, k_next, k_lp)
+        else:
+            a_next = pi.sample(st.actor, nobs, k_next)
+            logp = jnp.zeros(nobs.shape[:-1])
         q_next = self.q_reduce(nets.critic_apply_factored(st.critic_target, nobs, a_next, self.loop_critics), k_sub)
         y = jax.lax.stop_gradient(soft_target(rew, batch["terminated"], q_next, logp, alpha, c.gamma,
                                               c.entropy_backup))
@@ -279,29 +269,34 @@ class Agent:
         cupd, critic_opt = self.critic_tx.update(cgrad, st.critic_opt, st.critic)
         critic = optax.apply_updates(st.critic, cupd)
 
-        # --- actor ----------------------------------------------------------------------------------
-        actor, actor_opt, aloss, w_max = self.actor_step(st, obs, act, alpha, k_noise, k_cand, k_sub2)
+        # --- actor: the policy's loss against the critics before this update ------------------------
+        actor_loss, policy_m = pi.actor_loss(st.critic, st.critic_target, obs, act, alpha, (k_noise, k_cand, k_sub2))
+        aloss, agrad = jax.value_and_grad(actor_loss)(st.actor)
+        aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor)
+        actor = optax.apply_updates(st.actor, aupd)
 
-        # --- temperature (seed Eq. 8): descend -alpha (log pi + H_target), reusing log pi(a'|s') -----
-        log_alpha, alpha_opt = st.log_alpha, st.alpha_opt
+        # --- temperature: descend -alpha (log pi + H_target), reusing log pi(a'|s') ----------------
+        log_alpha, alpha_opt, alpha_m = st.log_alpha, st.alpha_opt, {}
         if c.auto_alpha:
             al, ag = jax.value_and_grad(alpha_loss)(st.log_alpha, logp, self.target_entropy)
             aup, alpha_opt = self.alpha_tx.update(ag, st.alpha_opt, st.log_alpha)
             log_alpha = optax.apply_updates(st.log_alpha, aup)
-            m["temperature/alpha_loss"] = al
+            alpha_m = {"temperature/alpha_loss": al}
 
         target = optax.incremental_update(critic, st.critic_target, c.tau)
 
-        m.update({
+        m = OrderedDict({
             "train/critic_loss": closs / c.critics,
             "train/actor_loss": aloss,
             "train/q_mean": q.mean(),
             "train/target_mean": y.mean(),
             "train/logp_next": logp.mean(),
             "train/entropy": -logp.mean(),
-            "train/qne_weight_max": w_max,
+            **policy_m,
             "temperature/alpha": alpha,
             "temperature/alpha_ratio": alpha / self.alpha_ref,
+            **alpha_m,
+            **rnd_m,
         })
         new = AgentState(actor=actor, actor_opt=actor_opt, critic=critic, critic_opt=critic_opt,
                          critic_target=target, log_alpha=log_alpha, alpha_opt=alpha_opt, rnd=rnd, key=key,
@@ -315,45 +310,6 @@ class Agent:
         leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
         return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
-    def metric_names(self) -> list[str]:
-        """Names of the metrics ``update`` returns (documented in docs/metrics.md)."""
-        c = self.cfg
-        names = ["train/critic_loss", "train/actor_loss", "train/q_mean", "train/target_mean", "train/logp_next",
-                 "train/entropy", "train/qne_weight_max", "temperature/alpha", "temperature/alpha_ratio"]
-        if c.auto_alpha:
-            names.append("temperature/alpha_loss")
-        if c.rnd:
-            names += ["explore/rnd_bonus", "explore/rnd_bonus_raw", "explore/rnd_loss"]
-        return names
-
-    def _actor_target(self, target_params, obs, a_t, ab, alpha, k_cand, k_sub):
-        """eps* of the actor loss: QNE (default), QSM or iDEM (SPEC §3)."""
-        c = self.cfg
-        if c.actor_target == "qsm":
-            def q_at(a):
-                return self.q_reduce(nets.critic_apply(target_params, obs, a), k_sub).sum()
-            g = jax.grad(q_at)(a_t)
-            return jax.lax.stop_gradient(dfn.qsm_target(g, ab, alpha)), {"w_max": jnp.asarray(0.0)}
-        eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, c.qne_candidates)                 # (B, K, d)
-        h = nets.critic_obs_features(target_params, obs)[:, :, None, :]                  # (E, B, 1, H)
-
-        def q_cand(h, a):
-            return self.q_reduce(nets.critic_head(target_params, h, a, self.loop_critics), k_sub)  # (b, K)
-
-        B, K = a0.shape[0], a0.shape[1]
-        bc = self.qne_chunk(B, K)
-        if bc < B:
-            # Blocks of bc states (about 8k candidate rows) at a time: activations stay in cache.
-            hs = jnp.moveaxis(h.reshape(h.shape[0], B // bc, bc, 1, h.shape[-1]), 1, 0)   # (n, E, bc, 1, H)
-            qk = jax.lax.map(lambda x: q_cand(*x), (hs, a0.reshape(B // bc, bc, K, -1))).reshape(B, K)
-        else:
-            qk = q_cand(h, a0)
-        eps_star, w = dfn.qne_target(qk, eps_k, alpha)
-        if c.actor_target == "idem":
-            gk = jax.grad(lambda a: q_cand(h, a).sum())(a0)
-            eps_star = dfn.idem_target(gk, w, ab, alpha)
-        return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
-
     # ----------------------------------------------------------------------------------------
     def _act(self, st: AgentState, obs):
         """Exploration action for one observation (S,): one policy sample, or UCB over samples."""
@@ -363,26 +319,12 @@ class Agent:
         if c.ucb_coef > 0:
             M = c.ucb_candidates
             o = jnp.broadcast_to(obs, (M, obs.shape[-1]))
-            a = self.sample(st.actor, o, k)                                                 # (M, d)
+            a = self.policy.sample(st.actor, o, k)                                          # (M, d)
             qs = nets.critic_apply_factored(st.critic, o, a)                              # (E, M)
             i, sd = ucb_select(qs, c.ucb_coef)
             return st, a[i], {"explore/ucb_bonus": c.ucb_coef * sd[i], "explore/q_std": sd.mean()}
-        return st, self.sample(st.actor, obs[None], k)[0], {}
+        return st, self.policy.sample(st.actor, obs[None], k)[0], {}
 
     def _act_eval(self, st: AgentState, obs, key):
-        """Evaluation action (SPEC §5): best of ``eval_candidates`` samples by min target Q."""
-        C = self.cfg.eval_candidates
-        if C == 1:
-            return self.sample(st.actor, obs[None], key)[0]
-        o = jnp.broadcast_to(obs, (C, obs.shape[-1]))
-        a = self.sample(st.actor, o, key)
-        q = nets.critic_apply_factored(st.critic_target, o, a).min(axis=0)
-        return a[jnp.argmax(q)]
-
-
-def make_agent(cfg: Config, obs_dim: int, act_dim: int) -> Agent:
-    """The agent class of ``cfg.algo``."""
-    if cfg.algo == "sac":
-        from .sac import SACAgent
-        return SACAgent(cfg, obs_dim, act_dim)
-    return Agent(cfg, obs_dim, act_dim)
+        """Evaluation action for one observation (S,): the policy's (docs/algorithm.md)."""
+        return self.policy.eval_action(st.actor, st.critic_target, obs, key)

@@ -1,0 +1,121 @@
+"""The MaxEntDP policy (Dong et al. 2025): a diffusion policy trained by Q-weighted noise estimation.
+
+The noise network is the factored fast path of ``networks`` (equal to the reference networks, see
+tests); sampling is DDPM with x0 clipping, log pi is the paper's Eq. 7 estimate, the actor target is
+QNE (the paper), QSM or iDEM, and evaluation takes the best of ``eval_candidates`` samples by min
+target Q (docs/algorithm.md).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import diffusion as dfn
+from .. import networks as nets
+
+
+class DiffusionPolicy:
+    """Noise-prediction network eps(a_t, t | s) and the estimators built on it."""
+
+    def __init__(self, cfg, obs_dim: int, act_dim: int, layout: str):
+        """``layout == "blocked"`` evaluates the log-probability one grid step at a time and QNE in
+        blocks of ~8k candidate rows, with the critics one after the other; ``"flat"`` in one batch each."""
+        self.cfg = cfg
+        self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+        self.chunk_logprob = self.chunk_qne = self.loop_critics = layout == "blocked"
+
+    def init(self, key):
+        c = self.cfg
+        return nets.noise_init(key, self.obs_dim, self.act_dim, c.actor_hidden, c.time_hidden, c.fourier_features)
+
+    def sample(self, params, obs, key):
+        """a ~ pi(.|s) by DDPM with x0 clipping. obs (B, S) -> (B, d)."""
+        T, d = self.cfg.diffusion_steps, self.act_dim
+        h_obs = nets.noise_obs_features(params, obs, d)                         # (B, H)
+        h_t = nets.noise_time_features(params, dfn.sampler_logsnr(T), d)        # (T, H)
+        return dfn.ddpm_sample(lambda x, i: nets.noise_head(params, h_obs + h_t[i], x),
+                               key, (*obs.shape[:-1], d), T)
+
+    def log_prob(self, params, obs, a, key):
+        """log pi(a|s) by the paper's Eq. 7. obs (B, S), a (B, d) -> (B,).
+
+        The observation part of the first layer is computed once and the time part once per grid step;
+        the blocked layout runs the grid steps one at a time (the (B*N, H) activations stay in cache).
+        """
+        c, d = self.cfg, self.act_dim
+        h_obs = nets.noise_obs_features(params, obs, d)[..., None, :]          # (B, 1, H)
+
+        def eps_fn(a_t, logsnr):                                                # (B, N, d), ()
+            return nets.noise_head(params, h_obs + nets.noise_time_features(params, logsnr, d), a_t)
+
+        return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule,
+                            map_steps=self.chunk_logprob)
+
+    def sample_logp(self, params, obs, key, logp_key):
+        """a ~ pi(.|s) by the sampler and log pi(a|s) by Eq. 7 with ``logp_key``."""
+        a = self.sample(params, obs, key)
+        return a, self.log_prob(params, obs, a, logp_key)
+
+    def q_reduce(self, qs, key):
+        """The ensemble rule of the QNE weights (the critic target's): min over a random subset."""
+        return nets.q_min_subset(qs, key, self.cfg.critic_subset)
+
+    def qne_chunk(self, B: int, K: int) -> int:
+        """States per block of the QNE critic evaluation: the largest divisor of B with <= 8192 rows."""
+        if not self.chunk_qne:
+            return B
+        target = max(1, 8192 // K)
+        return max(d for d in range(1, min(B, target) + 1) if B % d == 0)
+
+    def actor_loss(self, critic, critic_target, obs, act, alpha, keys):
+        """Q-weighted noise estimation with the target critics: ||eps(a_t, t|s) - eps*||^2 on noised
+        replay actions a_t, with eps* from :meth:`actor_target`; reports the largest QNE weight."""
+        k_noise, k_cand, k_sub = keys
+        a_t, ab, _ = dfn.noise_actions(k_noise, act)
+        eps_star, am = self.actor_target(critic_target, obs, a_t, ab, alpha, k_cand, k_sub)
+        logsnr = dfn.logsnr_from_alpha_bar(ab[..., 0])
+
+        def loss_fn(params):
+            pred = nets.noise_apply_factored(params, obs, a_t, logsnr)
+            return jnp.mean((pred - eps_star) ** 2)
+
+        return loss_fn, {"train/qne_weight_max": am["w_max"]}
+
+    def actor_target(self, target_params, obs, a_t, ab, alpha, k_cand, k_sub):
+        """eps* of the actor loss: QNE (default), QSM or iDEM (docs/algorithm.md)."""
+        c = self.cfg
+        if c.actor_target == "qsm":
+            def q_at(a):
+                return self.q_reduce(nets.critic_apply(target_params, obs, a), k_sub).sum()
+            g = jax.grad(q_at)(a_t)
+            return jax.lax.stop_gradient(dfn.qsm_target(g, ab, alpha)), {"w_max": jnp.asarray(0.0)}
+        eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, c.qne_candidates)                 # (B, K, d)
+        h = nets.critic_obs_features(target_params, obs)[:, :, None, :]                  # (E, B, 1, H)
+
+        def q_cand(h, a):
+            return self.q_reduce(nets.critic_head(target_params, h, a, self.loop_critics), k_sub)  # (b, K)
+
+        B, K = a0.shape[0], a0.shape[1]
+        bc = self.qne_chunk(B, K)
+        if bc < B:
+            # Blocks of bc states (about 8k candidate rows) at a time: activations stay in cache.
+            hs = jnp.moveaxis(h.reshape(h.shape[0], B // bc, bc, 1, h.shape[-1]), 1, 0)   # (n, E, bc, 1, H)
+            qk = jax.lax.map(lambda x: q_cand(*x), (hs, a0.reshape(B // bc, bc, K, -1))).reshape(B, K)
+        else:
+            qk = q_cand(h, a0)
+        eps_star, w = dfn.qne_target(qk, eps_k, alpha)
+        if c.actor_target == "idem":
+            gk = jax.grad(lambda a: q_cand(h, a).sum())(a0)
+            eps_star = dfn.idem_target(gk, w, ab, alpha)
+        return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
+
+    def eval_action(self, params, critic_target, obs, key):
+        """Best of ``eval_candidates`` samples by min target Q (1: a plain sample). obs (S,) -> (d,)."""
+        C = self.cfg.eval_candidates
+        if C == 1:
+            return self.sample(params, obs[None], key)[0]
+        o = jnp.broadcast_to(obs, (C, obs.shape[-1]))
+        a = self.sample(params, o, key)
+        q = nets.critic_apply_factored(critic_target, o, a).min(axis=0)
+        return a[jnp.argmax(q)]

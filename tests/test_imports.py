@@ -1,0 +1,89 @@
+"""The package's import graph: no circle anywhere in src/, and the configuration stays free of JAX."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import maxentdp
+from maxentdp import policies
+
+SRC = Path(maxentdp.__file__).parent
+
+
+def import_graph(src: Path) -> dict:
+    """module -> the modules of the package at ``src`` that it imports anywhere (top level or in functions)."""
+
+    def name(path: Path) -> str:
+        parts = path.relative_to(src.parent).with_suffix("").parts
+        return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+    files = {name(p): p for p in src.rglob("*.py")}
+    graph = {}
+    for mod, path in files.items():
+        package = mod if path.name == "__init__.py" else mod.rsplit(".", 1)[0]
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    parts = package.split(".")
+                    base = ".".join(parts[: len(parts) - node.level + 1] + ([base] if base else []))
+                # `from pkg import name`: name is a submodule or an attribute of pkg
+                names = [f"{base}.{a.name}" if f"{base}.{a.name}" in files else base for a in node.names]
+            else:
+                continue
+            deps.update(n for n in names if n in files and n != mod)
+        graph[mod] = deps
+    return graph
+
+
+def find_cycle(graph: dict):
+    """One import cycle as a list of modules [m, ..., m], or None."""
+    state = {}   # 1: on the current path, 2: done
+
+    def visit(m, path):
+        state[m] = 1
+        for d in sorted(graph[m]):
+            if state.get(d) == 1:
+                return path[path.index(d):] + [d]
+            if d not in state and (cycle := visit(d, path + [d])):
+                return cycle
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state and (cycle := visit(m, [m])):
+            return cycle
+    return None
+
+
+def test_no_import_cycle_in_src():
+    graph = import_graph(SRC)
+    assert {"maxentdp.learner", "maxentdp.policies.gaussian", "maxentdp.train"} <= set(graph)
+    assert "maxentdp.policies" in graph["maxentdp.learner"] and "maxentdp.policies" in graph["maxentdp.config"]
+    # the learner imports the registry's policies by name (importlib)
+    graph["maxentdp.learner"] |= {f"maxentdp.policies.{v.split(':')[0]}" for v in policies.POLICIES.values()}
+    assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_the_check_finds_a_cycle_closed_inside_a_function(tmp_path):
+    # as agent.py and sac.py had: a top-level import one way, an import inside a function the other
+    src = tmp_path / "pkg"
+    src.mkdir()
+    (src / "__init__.py").write_text("")
+    (src / "a.py").write_text("def f():\n    from .b import g\n")
+    (src / "b.py").write_text("from . import c\nfrom .a import f\n")
+    (src / "c.py").write_text("import os\n")
+    graph = import_graph(src)
+    assert graph == {"pkg": set(), "pkg.a": {"pkg.b"}, "pkg.b": {"pkg.a", "pkg.c"}, "pkg.c": set()}
+    assert find_cycle(graph) == ["pkg.a", "pkg.b", "pkg.a"]
+
+
+def test_the_configuration_and_the_registry_import_no_jax():
+    code = ("import sys, maxentdp.config, maxentdp.policies as p; "
+            "assert not any(m == 'jax' or m.startswith('jax.') for m in sys.modules), 'jax imported'; "
+            "assert maxentdp.config.Config.__dataclass_fields__['algo'].metadata['choices'] == tuple(p.POLICIES)")
+    subprocess.run([sys.executable, "-c", code], check=True)
