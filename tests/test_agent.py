@@ -64,6 +64,24 @@ def test_update_compiles_once_and_changes_everything():
     assert ag.trace_count == 1
 
 
+def test_metric_names_come_from_the_update_in_the_format_1_column_order():
+    # The names are read off the update (no hand-written list); their order is metrics.csv's, as in the
+    # committed format-1 run; reading them neither compiles nor counts as a compilation of the update.
+    from pathlib import Path
+    from maxentdp.train import read_run_config
+    fixture = Path(__file__).parent / "fixtures" / "run_v1"
+    info = json.loads((fixture / "config.json").read_text())
+    ag = Learner(read_run_config(fixture), info["obs_dim"], info["act_dim"])
+    header = (fixture / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert list(ag.metric_names) == header[1:header.index("train/episode_return")]
+    full = Learner(tiny(auto_alpha=True, rnd=True), OBS, ACT)
+    assert full.metric_names[-4:] == ("temperature/alpha_loss", "explore/rnd_bonus", "explore/rnd_bonus_raw",
+                                      "explore/rnd_loss")
+    assert full.trace_count == 0
+    full.update(full.init(jax.random.PRNGKey(0)), batch(0))
+    assert full.trace_count == 1
+
+
 def test_update_target_uses_min_of_two_target_critics():
     # Make critic 1's target output much larger than critic 0's: the critic target must follow the min.
     ag = Learner(tiny(entropy_backup=False), OBS, ACT)
