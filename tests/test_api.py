@@ -51,7 +51,7 @@ def test_act_maps_actions_as_training_does(tiny_run):
     policy = maxentdp.load(tiny_run["run_dir"], seed=3)
     obs = np.linspace(-0.1, 0.1, 8).reshape(2, 4).astype(np.float32)
     k = jax.random.split(jax.random.PRNGKey(3))[1]
-    raw = np.asarray(jax.vmap(lambda o, kk: policy._agent.sample(policy._state.actor, o[None], kk)[0])(
+    raw = np.asarray(jax.vmap(lambda o, kk: policy._agent.policy.sample(policy._state.actor, o[None], kk)[0])(
         obs, jax.random.split(k, 2)))
     assert np.allclose(policy.act(obs, candidates=1), 3.0 * raw, atol=1e-6)
 

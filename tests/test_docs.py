@@ -36,9 +36,9 @@ TEXT_SUFFIXES = {".py", ".md", ".toml", ".sh", ".txt", ".cfg", ".ini", ".json", 
 #: An outside algorithm reference, cited by section or by file name (spelt in two pieces so that this
 #: file does not match a plain grep for the name itself).
 OUTSIDE_REFERENCE = re.compile("SP" + "EC" + r"(\.md| §)")
-#: Files still allowed to cite it, relative to the repository root. Remove once agent.py/sac.py are
-#: rewritten: the set must end up empty (test_outside_reference_allowlist_is_current says when).
-ALLOWED_OUTSIDE_REFERENCE = {"src/maxentdp/agent.py"}
+#: Files still allowed to cite it, relative to the repository root: none since the algorithm core's
+#: rewrite (learner.py, policies/); test_outside_reference_allowlist_is_current keeps it current.
+ALLOWED_OUTSIDE_REFERENCE: set[str] = set()
 
 
 def _checked_files() -> list[str]:
@@ -93,16 +93,27 @@ def test_algorithm_page_is_linked_and_its_sections_exist():
     assert n_cited > 10
 
 
+def _is_module(name: str) -> bool:
+    import importlib.util
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ImportError:      # a parent is a module, not a package
+        return False
+
+
 def test_algorithm_page_names_only_functions_that_exist():
     import importlib
 
     page = (ROOT / "docs" / "algorithm.md").read_text()
-    modules = {p.stem for p in (ROOT / "src" / "maxentdp").glob("*.py")}
+    src = ROOT / "src" / "maxentdp"
+    modules = {p.stem for p in src.glob("*.py")} | {p.parent.name for p in src.glob("*/__init__.py")}
     names = set(re.findall(r"`((?:%s)(?:\.[A-Za-z_]\w*)+)`" % "|".join(sorted(modules)), page))
-    assert len(names) > 30
+    assert len(names) > 30 and any(n.startswith("policies.") for n in names)
     for name in sorted(names):
-        mod, *attrs = name.split(".")
-        obj = importlib.import_module(f"maxentdp.{mod}")
+        parts = name.split(".")
+        # the longest prefix that is a module of the package (policies.gaussian), then attributes
+        n = max(i for i in range(1, len(parts) + 1) if _is_module(".".join(["maxentdp", *parts[:i]])))
+        obj, attrs = importlib.import_module(".".join(["maxentdp", *parts[:n]])), parts[n:]
         for a in attrs:
             assert hasattr(obj, a), f"docs/algorithm.md names `{name}`, which does not exist"
             obj = getattr(obj, a)

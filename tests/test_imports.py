@@ -11,8 +11,13 @@ from maxentdp import policies
 SRC = Path(maxentdp.__file__).parent
 
 
-def import_graph(src: Path) -> dict:
-    """module -> the modules of the package at ``src`` that it imports anywhere (top level or in functions)."""
+def import_graph(src: Path, parents: bool = False) -> dict:
+    """module -> the modules of the package at ``src`` that it imports anywhere (top level or in functions).
+
+    A module's import of a package above it (``from . import __version__``) is left out unless ``parents``:
+    Python has run a package before any of its modules, so such an import closes a cycle only through the
+    package's top-level imports, which test_the_package_runs_only_the_configuration_at_import checks.
+    """
 
     def name(path: Path) -> str:
         parts = path.relative_to(src.parent).with_suffix("").parts
@@ -35,7 +40,7 @@ def import_graph(src: Path) -> dict:
                 names = [f"{base}.{a.name}" if f"{base}.{a.name}" in files else base for a in node.names]
             else:
                 continue
-            deps.update(n for n in names if n in files and n != mod)
+            deps.update(n for n in names if n in files and n != mod and (parents or not mod.startswith(n + ".")))
         graph[mod] = deps
     return graph
 
@@ -67,6 +72,21 @@ def test_no_import_cycle_in_src():
     # the learner imports the registry's policies by name (importlib)
     graph["maxentdp.learner"] |= {f"maxentdp.policies.{v.split(':')[0]}" for v in policies.POLICIES.values()}
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_the_package_runs_only_the_configuration_at_import():
+    # maxentdp/__init__.py imports the configuration at its top level and the API only inside functions;
+    # nothing the configuration imports imports the package back (it would see it half initialised).
+    tree = ast.parse((SRC / "__init__.py").read_text())
+    top = {n.module for n in tree.body if isinstance(n, ast.ImportFrom)} | {a.name for n in tree.body
+                                                                            if isinstance(n, ast.Import) for a in n.names}
+    assert top <= {"config", "sys", "types"}, top
+    graph, seen, todo = import_graph(SRC, parents=True), set(), ["maxentdp.config"]
+    while todo:
+        m = todo.pop()
+        seen.add(m)
+        todo += [d for d in graph[m] if d not in seen]
+    assert "maxentdp" not in seen, "the configuration imports the package back"
 
 
 def test_the_check_finds_a_cycle_closed_inside_a_function(tmp_path):

@@ -288,13 +288,13 @@ def test_sigterm_during_a_long_evaluation_stops_within_seconds(tmp_path, capsys)
 def test_eval_of_a_live_run_reads_the_checkpoint_that_replaced_a_pruned_one(tmp_path, monkeypatch, recwarn):
     import shutil
     import jax
-    from maxentdp.agent import make_agent
+    from maxentdp.learner import Learner
     from maxentdp.train import read_run_config
     rd = tmp_path / "run"
     shutil.copytree(os.path.join(os.path.dirname(__file__), "fixtures", "run_v1"), rd)
     info = json.loads((rd / "config.json").read_text())
     cfg = read_run_config(rd).resolved()
-    target = make_agent(cfg, info["obs_dim"], info["act_dim"]).init(jax.random.PRNGKey(0))
+    target = Learner(cfg, info["obs_dim"], info["act_dim"]).init(jax.random.PRNGKey(0))
     old = rd / "checkpoints" / "step_000000060"
     real = ckpt._load_one
 

@@ -144,9 +144,9 @@ class Policy:
             if candidates is None:  # the evaluation protocol of the run (`maxentdp eval`)
                 return agent._act_eval(st, obs, key)
             if candidates == 1:
-                return agent.sample(st.actor, obs[None], key)[0]
+                return agent.policy.sample(st.actor, obs[None], key)[0]
             o = jnp.broadcast_to(obs, (candidates, obs.shape[-1]))
-            a = agent.sample(st.actor, o, key)
+            a = agent.policy.sample(st.actor, o, key)
             return a[jnp.argmax(nets.critic_apply_factored(st.critic_target, o, a).min(axis=0))]
 
         fn = jax.jit(jax.vmap(agent._at_precision(one), in_axes=(None, 0, 0)))
@@ -194,8 +194,8 @@ def load(run_dir, seed: int = 0) -> Policy:
 
     from . import checkpoint as ckpt
     from . import envs
-    from .agent import make_agent
     from .config import validate
+    from .learner import Learner
     _t = _trainer()
     run_dir = Path(run_dir)
     group = _t.seed_group(run_dir)
@@ -209,7 +209,7 @@ def load(run_dir, seed: int = 0) -> Policy:
     env = envs.make_env(cfg.env)
     try:
         obs_dim, act_dim = envs.env_dims(env)
-        agent = make_agent(cfg, obs_dim, act_dim)
+        agent = Learner(cfg, obs_dim, act_dim)
         meta, state, _ = ckpt.load_latest(run_dir / "checkpoints", agent.init(jax.random.PRNGKey(cfg.seed)),
                                           with_host=False)
         return Policy(run_dir, cfg, agent, state, meta["step"], env, seed)
