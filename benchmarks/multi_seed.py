@@ -30,7 +30,7 @@ from update_step import random_batch  # noqa: E402
 from maxentdp import envs  # noqa: E402
 from maxentdp.learner import Learner  # noqa: E402
 from maxentdp.config import make_config  # noqa: E402
-from maxentdp.train import train  # noqa: E402
+from maxentdp.trainer import train  # noqa: E402
 
 
 def time_updates(agent, S: int, batch_size: int, od: int, ad: int, updates: int) -> tuple[float, float]:

@@ -27,7 +27,7 @@ from maxentdp import envs
 from maxentdp.learner import Learner
 from maxentdp.config import make_config
 from maxentdp.replay import ReplayBuffer, predicted_nbytes
-from maxentdp.train import train
+from maxentdp.trainer import train
 
 
 def speed(a) -> dict:

@@ -68,7 +68,7 @@ def test_metric_names_come_from_the_update_in_the_format_1_column_order():
     # The names are read off the update (no hand-written list); their order is metrics.csv's, as in the
     # committed format-1 run; reading them neither compiles nor counts as a compilation of the update.
     from pathlib import Path
-    from maxentdp.train import read_run_config
+    from maxentdp.trainer import read_run_config
     fixture = Path(__file__).parent / "fixtures" / "run_v1"
     info = json.loads((fixture / "config.json").read_text())
     ag = Learner(read_run_config(fixture), info["obs_dim"], info["act_dim"])

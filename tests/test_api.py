@@ -92,10 +92,13 @@ def test_load_refuses_foreign_missing_and_newer_dirs(tmp_path):
     assert maxentdp.load(FIXTURE).act(np.zeros(4)).shape == (1,)
 
 
-def test_the_submodule_and_the_function_coexist():
-    import maxentdp.train  # noqa: F401  (binds nothing over the function)
-    from maxentdp.train import evaluate_run  # noqa: F401
-    assert callable(maxentdp.train) and callable(maxentdp.load)
+def test_the_trainer_module_and_the_api_function_coexist():
+    import types
+
+    import maxentdp.trainer
+    from maxentdp.trainer import evaluate_run  # noqa: F401
+    assert callable(maxentdp.train) and not isinstance(maxentdp.train, types.ModuleType) and callable(maxentdp.load)
+    assert isinstance(maxentdp.trainer, types.ModuleType) and maxentdp.train is not maxentdp.trainer.train
 
 
 def test_readme_example(tmp_path, monkeypatch):

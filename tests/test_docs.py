@@ -5,6 +5,8 @@ import re
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from maxentdp import docs_tables
 
 README = Path(__file__).resolve().parent.parent / "README.md"
@@ -23,6 +25,50 @@ def test_table_lists_every_option_and_preset_value():
     assert "| `--logprob-samples` | 50 | 2 | 4 |" in table
     assert "| `--logprob-rule` | paper | midpoint |  |" in table
     assert table.count("\n") == len(docs_tables.Config.__dataclass_fields__) + 1
+
+
+def test_metrics_tables_are_current():
+    # README.md and docs/metrics.md hold the table generated from the update's metric names and the trainer's
+    # columns; a stale copy (a metric added, removed or renamed in the code) fails here
+    for name, begin, end, make in docs_tables.GENERATED:
+        text = (ROOT / name).read_text()
+        assert text.count(begin) == 1 and text.count(end) == 1, f"{name} lacks its generated section {begin}"
+        current = text[text.index(begin):text.index(end) + len(end)]
+        assert current == make(), f"{name}'s generated table is stale: run `python -m maxentdp.docs_tables --write`"
+
+
+def test_metrics_table_lists_the_columns_a_run_writes():
+    from maxentdp.config import make_config
+    from maxentdp.learner import Learner
+    from maxentdp.trainer import metric_columns
+
+    rows = dict(docs_tables.metric_rows())
+    cfg = make_config("fast", auto_alpha=True, rnd=True, ucb_coef=0.1)
+    header = metric_columns(Learner(cfg, 3, 2))
+    assert list(rows)[:len(header)] == header              # every column, in metrics.csv's order
+    assert rows["train/critic_loss"] == rows["train/episodes"] == rows["eval/return_mean"] == "always"
+    assert rows["temperature/alpha_loss"] == "with `--auto-alpha`" and rows["explore/rnd_loss"] == "with `--rnd`"
+    assert rows["explore/q_std"] == "with `--ucb-coef` > 0" and rows["perf/update_share"] == "TensorBoard only"
+    # a metric without a meaning (or a meaning without a metric) is refused, not rendered as a blank cell
+    try:
+        docs_tables.METRIC_MEANINGS["train/made_up"] = "nothing"
+        with pytest.raises(ValueError, match="train/made_up"):
+            docs_tables.metrics_table()
+    finally:
+        del docs_tables.METRIC_MEANINGS["train/made_up"]
+
+
+def test_generated_sections_are_rewritten_in_place(tmp_path):
+    for name in {g[0] for g in docs_tables.GENERATED}:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        text = (ROOT / name).read_text()
+        for _, begin, end, _ in (g for g in docs_tables.GENERATED if g[0] == name):
+            text = docs_tables.replace_section(text, begin, end, f"{begin}\n| stale |\n{end}")
+        (tmp_path / name).write_text(text)
+    assert docs_tables.write(tmp_path) == sorted({g[0] for g in docs_tables.GENERATED})
+    for name in {g[0] for g in docs_tables.GENERATED}:
+        assert (tmp_path / name).read_text() == (ROOT / name).read_text()
+    assert docs_tables.write(tmp_path) == []
 
 
 # --------------------------------------------------------------------------------------------

@@ -67,7 +67,7 @@ def find_cycle(graph: dict):
 
 def test_no_import_cycle_in_src():
     graph = import_graph(SRC)
-    assert {"maxentdp.learner", "maxentdp.policies.gaussian", "maxentdp.train"} <= set(graph)
+    assert {"maxentdp.learner", "maxentdp.policies.gaussian", "maxentdp.trainer"} <= set(graph)
     assert "maxentdp.policies" in graph["maxentdp.learner"] and "maxentdp.policies" in graph["maxentdp.config"]
     # the learner imports the registry's policies by name (importlib)
     graph["maxentdp.learner"] |= {f"maxentdp.policies.{v.split(':')[0]}" for v in policies.POLICIES.values()}
@@ -78,9 +78,9 @@ def test_the_package_runs_only_the_configuration_at_import():
     # maxentdp/__init__.py imports the configuration at its top level and the API only inside functions;
     # nothing the configuration imports imports the package back (it would see it half initialised).
     tree = ast.parse((SRC / "__init__.py").read_text())
-    top = {n.module for n in tree.body if isinstance(n, ast.ImportFrom)} | {a.name for n in tree.body
-                                                                            if isinstance(n, ast.Import) for a in n.names}
-    assert top <= {"config", "sys", "types"}, top
+    top = {n.module for n in tree.body if isinstance(n, ast.ImportFrom)}
+    top |= {a.name for n in tree.body if isinstance(n, ast.Import) for a in n.names}
+    assert top <= {"config"}, top
     graph, seen, todo = import_graph(SRC, parents=True), set(), ["maxentdp.config"]
     while todo:
         m = todo.pop()

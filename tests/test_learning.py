@@ -6,7 +6,7 @@ solve InvertedPendulum within 10k steps, which would make these tests twice as s
 import pytest
 
 from maxentdp.config import make_config
-from maxentdp.train import train
+from maxentdp.trainer import train
 
 # Pendulum-v1, fast preset, 5,000 steps: seeds 0, 1, 2 measured on 2026-12-14 reached -96, -152, -149
 # at step 5,000 (and -1544, -1518, -1663 at step 2,000, before learning took hold).

@@ -8,7 +8,7 @@ import pytest
 
 from maxentdp import checkpoint as ckpt
 from maxentdp.errors import ConfigError
-from maxentdp.train import train
+from maxentdp.trainer import resume, train
 
 from test_train import cfg
 
@@ -38,7 +38,7 @@ def test_seeds_match_separate_runs_and_resume(tmp_path):
     assert json.loads((tmp_path / "multi" / "seeds.json").read_text())["seeds"] == [0, 3]
     # a multi-seed directory resumes as a whole (step 100 is a log, eval and checkpoint step of the
     # uninterrupted single runs too), and each seed dir is an ordinary run directory
-    train(cfg(), tmp_path / "multi", resume=True, overrides={"steps": 200}, progress=False, quiet=True)
+    resume(tmp_path / "multi", overrides={"steps": 200}, progress=False, quiet=True)
     for seed in (0, 3):
         single = tmp_path / f"single{seed}"
         train(cfg(**EXTRA, seed=seed), single, progress=False, quiet=True)

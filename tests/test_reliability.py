@@ -91,7 +91,7 @@ import numpy as np  # noqa: E402
 import broken_envs  # noqa: E402,F401  (registers the broken environments)
 from maxentdp.config import make_config  # noqa: E402
 from maxentdp.errors import CheckpointError, NonFiniteError  # noqa: E402
-from maxentdp.train import train  # noqa: E402
+from maxentdp.trainer import resume, train  # noqa: E402
 
 TINY = dict(actor_hidden=(32, 32), time_hidden=(16, 16), fourier_features=8, critic_hidden=(32, 32),
             batch_size=16, qne_candidates=8, logprob_samples=3, logprob_steps=4, diffusion_steps=5,
@@ -133,7 +133,7 @@ def test_overflowing_loss_stops_within_one_update_and_no_bad_checkpoint(tmp_path
 
 def test_nonfinite_report_names_the_ensemble_member():
     from maxentdp.learner import Learner
-    from maxentdp.train import _nonfinite_report
+    from maxentdp.trainer import _nonfinite_report
     ag = Learner(cfg("Good-v0", critics=3), 3, 2)
     st = ag.init(jax.random.PRNGKey(0))
     crit = jax.tree_util.tree_map(lambda x: x, st.critic)
@@ -172,7 +172,7 @@ def test_a_crash_mid_save_leaves_the_previous_checkpoint_usable(tmp_path):
     tmp.mkdir()
     (tmp / "agent.msgpack").write_bytes(b"\x00" * 10)
     assert ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000100"
-    train(cfg("InvertedPendulum-v5"), rd, resume=True, overrides={"steps": 150}, progress=False, quiet=True)
+    resume(rd, overrides={"steps": 150}, progress=False, quiet=True)
     assert ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000150"
     assert not tmp.exists()      # what a crash left is removed by the next writer (it holds the lock)
 
@@ -181,7 +181,7 @@ FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "run_v1")
 
 
 def test_committed_format_1_checkpoint_still_loads():
-    from maxentdp.train import evaluate_run
+    from maxentdp.trainer import evaluate_run
     r = evaluate_run(FIXTURE, episodes=1)
     assert r["step"] == 60 and np.isfinite(r["return_mean"])
     meta = ckpt.read_meta(ckpt.list_checkpoints(os.path.join(FIXTURE, "checkpoints"))[-1])
@@ -198,7 +198,7 @@ def test_a_newer_checkpoint_format_is_refused_clearly(tmp_path):
     meta["format_version"] = 99
     (latest / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="format version 99.*Upgrade maxentdp"):
-        from maxentdp.train import evaluate_run
+        from maxentdp.trainer import evaluate_run
         evaluate_run(rd, episodes=1)
 
 
@@ -252,7 +252,7 @@ def test_tensorboard_continues_from_the_checkpoint_step(tmp_path):
     from conftest import tb_events
     rd = tmp_path / "r"
     train(cfg("InvertedPendulum-v5", steps=200), rd, progress=False, quiet=True)
-    train(cfg("InvertedPendulum-v5"), rd, resume=True, overrides={"steps": 300}, progress=False, quiet=True)
+    resume(rd, overrides={"steps": 300}, progress=False, quiet=True)
     purges = [ev.step for ev in tb_events(rd)
               if ev.HasField("session_log") and ev.session_log.status == ev.session_log.START]
     # TensorBoard discards events at or after this step from the earlier files: steps continue at 201

@@ -191,7 +191,7 @@ def test_eval_of_a_run_without_checkpoint(tmp_path, capsys):
 
 def test_eval_warns_about_a_checkpoint_of_another_run(tmp_path):
     import shutil
-    from maxentdp.train import evaluate_run
+    from maxentdp.trainer import evaluate_run
     rd = tmp_path / "run"
     shutil.copytree(os.path.join(os.path.dirname(__file__), "fixtures", "run_v1"), rd)
     info = json.loads((rd / "config.json").read_text())
@@ -289,7 +289,7 @@ def test_eval_of_a_live_run_reads_the_checkpoint_that_replaced_a_pruned_one(tmp_
     import shutil
     import jax
     from maxentdp.learner import Learner
-    from maxentdp.train import read_run_config
+    from maxentdp.trainer import read_run_config
     rd = tmp_path / "run"
     shutil.copytree(os.path.join(os.path.dirname(__file__), "fixtures", "run_v1"), rd)
     info = json.loads((rd / "config.json").read_text())

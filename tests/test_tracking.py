@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from maxentdp.errors import ConfigError
-from maxentdp.train import train
+from maxentdp.trainer import train
 
 from test_train import cfg
 

@@ -11,7 +11,7 @@ from flax import serialization
 from maxentdp import checkpoint as ckpt
 from maxentdp.config import make_config
 from maxentdp.errors import RunDirError
-from maxentdp.train import train
+from maxentdp.trainer import resume, train
 
 from conftest import tb_events
 
@@ -87,7 +87,7 @@ def test_same_seed_same_run_different_seed_differs(tmp_path):
 def test_resume_continues_exactly(tmp_path, extra):
     full = train(cfg(**extra), tmp_path / "full", progress=False, quiet=True)
     train(cfg(steps=200, **extra), tmp_path / "part", progress=False, quiet=True)
-    train(cfg(), tmp_path / "part", resume=True, overrides={"steps": 300}, progress=False, quiet=True)
+    resume(tmp_path / "part", overrides={"steps": 300}, progress=False, quiet=True)
     assert latest_agent_bytes(tmp_path / "full") == latest_agent_bytes(tmp_path / "part")
     assert (tmp_path / "full/metrics.csv").read_text() == (tmp_path / "part/metrics.csv").read_text()
     # wall.csv continues the first process's wall time (it is not reproducible, so kept out of metrics.csv)
@@ -98,7 +98,7 @@ def test_resume_continues_exactly(tmp_path, extra):
 def test_resume_refuses_structural_change(tmp_path):
     train(cfg(steps=200), tmp_path / "r", progress=False, quiet=True)
     with pytest.raises(RunDirError, match="critics: 2 -> 4"):
-        train(cfg(), tmp_path / "r", resume=True, overrides={"critics": 4}, progress=False, quiet=True)
+        resume(tmp_path / "r", overrides={"critics": 4}, progress=False, quiet=True)
 
 
 def tb_tags(run_dir):
@@ -132,7 +132,7 @@ def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
     if "auto_alpha" in extra:
         alphas = {r["temperature/alpha"] for r in trained}
         assert len(alphas) > 1                      # the temperature moves
-    train(cfg(), rd, resume=True, overrides={"steps": 300}, progress=False, quiet=True)
+    resume(rd, overrides={"steps": 300}, progress=False, quiet=True)
     rows = list(csv.DictReader(open(rd / "metrics.csv")))
     assert int(rows[-1]["step"]) == 300 and ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000300"
 
@@ -142,8 +142,8 @@ def test_resume_with_fewer_steps_than_done_is_refused(tmp_path):
     train(cfg(steps=200), tmp_path / "r", progress=False, quiet=True)
     before = (tmp_path / "r/metrics.csv").read_text()
     with pytest.raises(ConfigError, match="below the step 200"):
-        train(cfg(), tmp_path / "r", resume=True, overrides={"steps": 150}, progress=False, quiet=True)
+        resume(tmp_path / "r", overrides={"steps": 150}, progress=False, quiet=True)
     assert (tmp_path / "r/metrics.csv").read_text() == before
     # resuming a finished run without --steps is a no-op, and changes nothing
-    s = train(cfg(), tmp_path / "r", resume=True, overrides={}, progress=False, quiet=True)
+    s = resume(tmp_path / "r", overrides={}, progress=False, quiet=True)
     assert s["steps"] == 200 and (tmp_path / "r/metrics.csv").read_text() == before

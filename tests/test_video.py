@@ -10,7 +10,7 @@ import pytest
 
 from maxentdp import video
 from maxentdp.errors import ConfigError, RenderError
-from maxentdp.train import evaluate_run, train
+from maxentdp.trainer import evaluate_run, train
 
 from test_train import cfg
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import importlib
 import typing
 from pathlib import Path
 
@@ -68,8 +67,9 @@ def check_options(options: dict) -> dict:
 
 
 def _trainer():
-    """The module ``maxentdp.train`` (the package attribute of that name is the function :func:`train`)."""
-    return importlib.import_module("maxentdp.train")
+    """The module :mod:`maxentdp.trainer`, imported on first use (it imports JAX)."""
+    from . import trainer
+    return trainer
 
 
 def train(env: str | None = None, *, preset: str = "paper", run_dir=None, resume=None, overwrite: bool = False,
@@ -81,7 +81,7 @@ def train(env: str | None = None, *, preset: str = "paper", run_dir=None, resume
     continues a run (only the options ``--resume`` allows may then be given). The result holds
     ``run_dir`` (pass it to :func:`load`), ``steps`` and ``last_eval_return`` (and, with ``seeds``,
     ``run_dirs`` and ``last_eval_returns``). Bad input raises :class:`maxentdp.errors.UserError` with the
-    command line's message; a SIGINT/SIGTERM writes a checkpoint and raises ``maxentdp.train.Interrupted``.
+    command line's message; a SIGINT/SIGTERM writes a checkpoint and raises ``maxentdp.trainer.Interrupted``.
     """
     _t = _trainer()
     if env is not None:
@@ -92,8 +92,7 @@ def train(env: str | None = None, *, preset: str = "paper", run_dir=None, resume
             raise ConfigError("Give the run directory once: train(resume=RUN_DIR) (without run_dir).")
         if seeds is not None:
             raise ConfigError("seeds cannot be combined with resume: a multi-seed directory resumes all its seeds.")
-        return _t.train(Config(), run_dir=Path(resume), resume=True, overrides=given, progress=progress,
-                        quiet=quiet)
+        return _t.resume(Path(resume), overrides=given, progress=progress, quiet=quiet)
     if seeds is not None and "seed" in given:
         raise ConfigError("Give either seed (one run) or seeds (several at once), not both.")
     try:

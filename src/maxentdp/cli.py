@@ -212,7 +212,7 @@ def _dispatch(args) -> int:
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
              if hasattr(args, f.name) and f.name not in _SKIP}
     if args.command == "train":
-        from .train import EXIT_INTERRUPTED, Interrupted, train
+        from .trainer import EXIT_INTERRUPTED, Interrupted, resume, train
         try:
             if args.resume is not None:
                 if args.run_dir is not None and args.run_dir != args.resume:
@@ -221,7 +221,7 @@ def _dispatch(args) -> int:
                 if args.seeds is not None:
                     raise ConfigError("--seeds cannot be combined with --resume: a multi-seed directory resumes "
                                       "all its seeds (`maxentdp train --resume RUN_DIR`).")
-                train(Config(), run_dir=args.resume, resume=True, overrides=given, progress=not args.no_progress)
+                resume(args.resume, overrides=given, progress=not args.no_progress)
             else:
                 if args.seeds is not None and "seed" in given:
                     raise ConfigError("Give either --seed (one run) or --seeds (several at once), not both.")
@@ -236,7 +236,7 @@ def _dispatch(args) -> int:
             return EXIT_INTERRUPTED
         return 0
     if args.command == "eval":
-        from .train import evaluate_run
+        from .trainer import evaluate_run
         if args.episodes is not None and args.episodes < 1:
             raise ConfigError(f"Invalid --episodes={args.episodes}: evaluate at least one episode.")
         if args.candidates is not None and args.candidates < 1:

@@ -49,7 +49,7 @@ def group_command(trials: list[Trial], group_dir: Path) -> list[str] | None:
     in every seed resumes as a whole; anything else (seeds run or resumed apart) returns None: the seeds
     then run as separate trials, each of which is an ordinary run directory.
     """
-    from .train import SEED_GROUP_MARKER, seed_group
+    from .trainer import SEED_GROUP_MARKER, seed_group
     seeds = [t.seed for t in trials]
     steps = trials[0].config.steps
     dirs = [t.run_dir(group_dir.parent.parent) for t in trials]
