@@ -51,7 +51,7 @@ def test_act_maps_actions_as_training_does(tiny_run):
     policy = maxentdp.load(tiny_run["run_dir"], seed=3)
     obs = np.linspace(-0.1, 0.1, 8).reshape(2, 4).astype(np.float32)
     k = jax.random.split(jax.random.PRNGKey(3))[1]
-    raw = np.asarray(jax.vmap(lambda o, kk: policy._agent.sample(policy._state.actor, o[None], kk)[0])(
+    raw = np.asarray(jax.vmap(lambda o, kk: policy._agent.policy.sample(policy._state.actor, o[None], kk)[0])(
         obs, jax.random.split(k, 2)))
     assert np.allclose(policy.act(obs, candidates=1), 3.0 * raw, atol=1e-6)
 
@@ -92,10 +92,13 @@ def test_load_refuses_foreign_missing_and_newer_dirs(tmp_path):
     assert maxentdp.load(FIXTURE).act(np.zeros(4)).shape == (1,)
 
 
-def test_the_submodule_and_the_function_coexist():
-    import maxentdp.train  # noqa: F401  (binds nothing over the function)
-    from maxentdp.train import evaluate_run  # noqa: F401
-    assert callable(maxentdp.train) and callable(maxentdp.load)
+def test_the_trainer_module_and_the_api_function_coexist():
+    import types
+
+    import maxentdp.trainer
+    from maxentdp.trainer import evaluate_run  # noqa: F401
+    assert callable(maxentdp.train) and not isinstance(maxentdp.train, types.ModuleType) and callable(maxentdp.load)
+    assert isinstance(maxentdp.trainer, types.ModuleType) and maxentdp.train is not maxentdp.trainer.train
 
 
 def test_readme_example(tmp_path, monkeypatch):

@@ -5,6 +5,8 @@ import re
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from maxentdp import docs_tables
 
 README = Path(__file__).resolve().parent.parent / "README.md"
@@ -25,6 +27,50 @@ def test_table_lists_every_option_and_preset_value():
     assert table.count("\n") == len(docs_tables.Config.__dataclass_fields__) + 1
 
 
+def test_metrics_tables_are_current():
+    # README.md and docs/metrics.md hold the table generated from the update's metric names and the trainer's
+    # columns; a stale copy (a metric added, removed or renamed in the code) fails here
+    for name, begin, end, make in docs_tables.GENERATED:
+        text = (ROOT / name).read_text()
+        assert text.count(begin) == 1 and text.count(end) == 1, f"{name} lacks its generated section {begin}"
+        current = text[text.index(begin):text.index(end) + len(end)]
+        assert current == make(), f"{name}'s generated table is stale: run `python -m maxentdp.docs_tables --write`"
+
+
+def test_metrics_table_lists_the_columns_a_run_writes():
+    from maxentdp.config import make_config
+    from maxentdp.learner import Learner
+    from maxentdp.trainer import metric_columns
+
+    rows = dict(docs_tables.metric_rows())
+    cfg = make_config("fast", auto_alpha=True, rnd=True, ucb_coef=0.1)
+    header = metric_columns(Learner(cfg, 3, 2))
+    assert list(rows)[:len(header)] == header              # every column, in metrics.csv's order
+    assert rows["train/critic_loss"] == rows["train/episodes"] == rows["eval/return_mean"] == "always"
+    assert rows["temperature/alpha_loss"] == "with `--auto-alpha`" and rows["explore/rnd_loss"] == "with `--rnd`"
+    assert rows["explore/q_std"] == "with `--ucb-coef` > 0" and rows["perf/update_share"] == "TensorBoard only"
+    # a metric without a meaning (or a meaning without a metric) is refused, not rendered as a blank cell
+    try:
+        docs_tables.METRIC_MEANINGS["train/made_up"] = "nothing"
+        with pytest.raises(ValueError, match="train/made_up"):
+            docs_tables.metrics_table()
+    finally:
+        del docs_tables.METRIC_MEANINGS["train/made_up"]
+
+
+def test_generated_sections_are_rewritten_in_place(tmp_path):
+    for name in {g[0] for g in docs_tables.GENERATED}:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        text = (ROOT / name).read_text()
+        for _, begin, end, _ in (g for g in docs_tables.GENERATED if g[0] == name):
+            text = docs_tables.replace_section(text, begin, end, f"{begin}\n| stale |\n{end}")
+        (tmp_path / name).write_text(text)
+    assert docs_tables.write(tmp_path) == sorted({g[0] for g in docs_tables.GENERATED})
+    for name in {g[0] for g in docs_tables.GENERATED}:
+        assert (tmp_path / name).read_text() == (ROOT / name).read_text()
+    assert docs_tables.write(tmp_path) == []
+
+
 # --------------------------------------------------------------------------------------------
 # The repository stands alone: no citation of a reference file that is not in it.
 # --------------------------------------------------------------------------------------------
@@ -36,9 +82,9 @@ TEXT_SUFFIXES = {".py", ".md", ".toml", ".sh", ".txt", ".cfg", ".ini", ".json", 
 #: An outside algorithm reference, cited by section or by file name (spelt in two pieces so that this
 #: file does not match a plain grep for the name itself).
 OUTSIDE_REFERENCE = re.compile("SP" + "EC" + r"(\.md| §)")
-#: Files still allowed to cite it, relative to the repository root. Remove once agent.py/sac.py are
-#: rewritten: the set must end up empty (test_outside_reference_allowlist_is_current says when).
-ALLOWED_OUTSIDE_REFERENCE = {"src/maxentdp/agent.py"}
+#: Files still allowed to cite it, relative to the repository root: none since the algorithm core's
+#: rewrite (learner.py, policies/); test_outside_reference_allowlist_is_current keeps it current.
+ALLOWED_OUTSIDE_REFERENCE: set[str] = set()
 
 
 def _checked_files() -> list[str]:
@@ -93,16 +139,27 @@ def test_algorithm_page_is_linked_and_its_sections_exist():
     assert n_cited > 10
 
 
+def _is_module(name: str) -> bool:
+    import importlib.util
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ImportError:      # a parent is a module, not a package
+        return False
+
+
 def test_algorithm_page_names_only_functions_that_exist():
     import importlib
 
     page = (ROOT / "docs" / "algorithm.md").read_text()
-    modules = {p.stem for p in (ROOT / "src" / "maxentdp").glob("*.py")}
+    src = ROOT / "src" / "maxentdp"
+    modules = {p.stem for p in src.glob("*.py")} | {p.parent.name for p in src.glob("*/__init__.py")}
     names = set(re.findall(r"`((?:%s)(?:\.[A-Za-z_]\w*)+)`" % "|".join(sorted(modules)), page))
-    assert len(names) > 30
+    assert len(names) > 30 and any(n.startswith("policies.") for n in names)
     for name in sorted(names):
-        mod, *attrs = name.split(".")
-        obj = importlib.import_module(f"maxentdp.{mod}")
+        parts = name.split(".")
+        # the longest prefix that is a module of the package (policies.gaussian), then attributes
+        n = max(i for i in range(1, len(parts) + 1) if _is_module(".".join(["maxentdp", *parts[:i]])))
+        obj, attrs = importlib.import_module(".".join(["maxentdp", *parts[:n]])), parts[n:]
         for a in attrs:
             assert hasattr(obj, a), f"docs/algorithm.md names `{name}`, which does not exist"
             obj = getattr(obj, a)
