@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Optional
 
+from . import paper
 from .errors import ConfigError
 
 
@@ -21,15 +22,8 @@ def _f(default, help: str, structural: bool = False, **kw):
 
 
 # Temperatures found by the MaxEntDP authors (Dong et al. 2025; the seed's "Vanilla" rows;
-# docs/algorithm.md §7), keyed by the environment name without its version suffix.
-PAPER_TEMPERATURES = {
-    "HalfCheetah": 0.2,
-    "Hopper": 0.05,
-    "Walker2d": 0.01,
-    "Ant": 0.05,
-    "Humanoid": 0.02,
-    "Swimmer": 0.01,
-}
+# docs/algorithm.md §7), keyed by the environment name without its version suffix; in data/paper.toml.
+PAPER_TEMPERATURES = paper.temperatures()
 #: Used for any other environment when ``--temperature`` is not given.
 DEFAULT_TEMPERATURE = 0.05
 

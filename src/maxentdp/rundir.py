@@ -1,4 +1,12 @@
-"""The run-directory layer: its file names, and one writer per directory (an OS-level lock).
+"""The run-directory layer: the layout and file names of run directories and sweeps, finding and reading
+run directories, and one writer per directory (an OS-level lock).
+
+Layout. ``maxentdp train`` writes one run directory (default ``runs/<env>-<timestamp>``): ``config.json``,
+``metrics.csv``, ``wall.csv``, ``checkpoints/``; ``--seeds`` writes ``RUN_DIR/seeds.json`` and one run
+directory ``RUN_DIR/seed<k>`` per seed. A sweep writes ``RUNS_DIR/<experiment>/``: ``experiment.toml``,
+``sweep.json``, ``logs/`` and ``configs/`` (one log and one configuration file per trial) and each trial's run
+directory ``<env>/<variant>/seed<k>`` (with its ``trial.json``). An environment id names a directory through
+:func:`env_dirname`.
 
 A process that writes a run directory holds ``RUN_DIR/.lock`` with ``fcntl.flock`` through an open file
 descriptor for as long as it writes; the file holds the writer's PID (for the message only). The kernel
@@ -8,23 +16,169 @@ drops the lock when the process dies, however it dies, so a SIGKILL never leaves
 
 from __future__ import annotations
 
+import csv
 import fcntl
+import json
+import math
 import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .errors import RunDirError
 
 CONFIG_FILE = "config.json"        # marks a run directory (written by `maxentdp train`)
-METRICS_FILE = "metrics.csv"
+METRICS_FILE = "metrics.csv"       # one row per logged step (logger.MetricsLogger)
 TRIAL_FILE = "trial.json"          # written by a sweep next to config.json
 SEEDS_FILE = "seeds.json"          # marks the parent of a `--seeds` run
 CHECKPOINTS_DIR = "checkpoints"
 LOCK_FILE = ".lock"
-WALL_FILE = "wall.csv"              # step,wall_s of every evaluation (wall clock: not in metrics.csv)
+WALL_FILE = "wall.csv"             # step,wall_s of every evaluation (wall clock: not in metrics.csv)
 TMP_PREFIX = ".tmp-"               # temporary files and directories of atomic writes
+BACKUP_INFIX = ".old-"             # `train --overwrite` renames an old run directory to <dir>.old-<timestamp>
+
+# A sweep's experiment directory RUNS_DIR/<experiment>/
+EXPERIMENT_COPY = "experiment.toml"  # the experiment file the trials were run from
+SWEEP_FILE = "sweep.json"            # the status of every trial
+LOGS_DIR = "logs"                    # one log per trial (or per group of seeds)
+CONFIGS_DIR = "configs"              # one `train --config` file per trial (or per group of seeds)
+STOP_FILE = ".stop"                  # in LOGS_DIR: running Ray trials stop (checkpoint) when it appears
+
+
+# --------------------------------------------------------------------------------------------
+# Layout
+# --------------------------------------------------------------------------------------------
+
+def env_dirname(env_id: str) -> str:
+    """The directory-name form of an environment id: ``/`` and ``:`` become ``_`` (``Hopper-v5`` stays)."""
+    return str(env_id).replace("/", "_").replace(":", "_")
+
+
+def default_run_dir(env_id: str) -> Path:
+    """``runs/<env>-<timestamp>``: the run directory of `maxentdp train` without ``--run-dir``."""
+    return Path("runs") / f"{env_dirname(env_id)}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def seed_dir(parent: Path, seed: int) -> Path:
+    """The run directory of one seed of a ``--seeds`` run (and of a sweep's trial below its variant)."""
+    return Path(parent) / f"seed{seed}"
+
+
+def experiment_dir(runs_dir: Path, name: str) -> Path:
+    """A sweep's directory of one experiment, ``RUNS_DIR/<experiment>`` (absolute)."""
+    return (Path(runs_dir) / name).resolve()
+
+
+def trial_dir(exp_dir: Path, env: str, variant: str, seed: int) -> Path:
+    """A sweep trial's run directory: ``<experiment dir>/<env>/<variant>/seed<k>``."""
+    return seed_dir(Path(exp_dir) / env_dirname(env) / variant, seed)
+
+
+def _trial_stem(env: str, variant: str, seed: int | None) -> str:
+    return f"{env_dirname(env)}.{variant}.{'seeds' if seed is None else f'seed{seed}'}"
+
+
+def trial_log(exp_dir: Path, env: str, variant: str, seed: int | None = None) -> Path:
+    """The log of a sweep's trial (``seed=None``: of the group of seeds of ``--vectorize-seeds``)."""
+    return Path(exp_dir) / LOGS_DIR / f"{_trial_stem(env, variant, seed)}.log"
+
+
+def trial_config(exp_dir: Path, env: str, variant: str, seed: int | None = None) -> Path:
+    """The ``train --config`` file of a sweep's trial (``seed=None``: of its group of seeds)."""
+    return Path(exp_dir) / CONFIGS_DIR / f"{_trial_stem(env, variant, seed)}.json"
+
+
+def is_run_dir(path: Path) -> bool:
+    """Whether ``path`` is a run directory (it holds the ``config.json`` that `maxentdp train` writes)."""
+    return (Path(path) / CONFIG_FILE).is_file()
+
+
+def find_run_dirs(runs_dir: Path) -> list[Path]:
+    """Every run directory under ``runs_dir`` (itself included, any depth), sorted, except ``*.old-*``
+    backups (``train --overwrite``) and anything inside a ``checkpoints`` directory."""
+    runs_dir = Path(runs_dir)
+    found = []
+    for marker in runs_dir.rglob(CONFIG_FILE):
+        rel_parts = marker.parent.relative_to(runs_dir).parts
+        if any(BACKUP_INFIX in p for p in rel_parts) or CHECKPOINTS_DIR in rel_parts or not marker.is_file():
+            continue
+        found.append(marker.parent)
+    return sorted(found)
+
+
+def seed_group(run_dir: Path) -> list[int] | None:
+    """The seeds of a multi-seed run directory (``--seeds``), or None for a single run."""
+    path = Path(run_dir) / SEEDS_FILE
+    if not path.is_file() or (Path(run_dir) / CONFIG_FILE).exists():
+        return None
+    try:
+        return [int(s) for s in json.loads(path.read_text())["seeds"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RunDirError(f"{path} is unreadable ({type(e).__name__}); it lists the seeds of a multi-seed run. "
+                          f"Resume the seeds one by one with `maxentdp train --resume {run_dir}/seed<k>`.") from None
+
+
+# --------------------------------------------------------------------------------------------
+# Reading (never locks: only complete files are read, and torn last lines are skipped)
+# --------------------------------------------------------------------------------------------
+
+def read_metrics(run_dir: Path) -> dict:
+    """A run's ``metrics.csv`` as ``{column: (steps, values)}`` with empty and non-finite cells dropped.
+
+    Rows whose length differs from the header's (a line torn by a run still writing) are ignored;
+    a step logged twice keeps its last value. Raises OSError or ValueError for a missing or foreign file.
+    """
+    with open(Path(run_dir) / METRICS_FILE, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows or not rows[0] or rows[0][0] != "step":
+        raise ValueError("no header starting with 'step'")
+    header = rows[0]
+    cells: dict[str, dict[int, float]] = {c: {} for c in header[1:]}
+    for r in rows[1:]:
+        if len(r) != len(header):
+            continue
+        try:
+            step = int(float(r[0]))
+        except ValueError:
+            continue
+        for c, v in zip(header[1:], r[1:]):
+            if v == "":
+                continue
+            try:
+                x = float(v)
+            except ValueError:
+                continue
+            if math.isfinite(x):
+                cells[c][step] = x
+    out = {}
+    for c, d in cells.items():
+        steps = np.array(sorted(d), dtype=np.int64)
+        out[c] = (steps, np.array([d[s] for s in steps], dtype=np.float64))
+    return out
+
+
+def read_wall(run_dir: Path) -> dict[int, float]:
+    """A run's ``wall.csv`` as {step: wall_s} (empty when absent or unreadable; a step written twice keeps
+    its last)."""
+    out: dict[int, float] = {}
+    try:
+        with open(Path(run_dir) / WALL_FILE, newline="") as f:
+            for r in csv.reader(f):
+                try:
+                    out[int(r[0])] = float(r[1])
+                except (ValueError, IndexError):
+                    continue  # the header, or a torn line
+    except OSError:
+        pass
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# One writer per directory
+# --------------------------------------------------------------------------------------------
 
 def _busy(run_dir: Path, pid: str) -> RunDirError:
     who = f"process {pid}" if pid else "another process"
@@ -147,7 +301,7 @@ def claim_new(run_dir: Path, overwrite: bool) -> list[RunDirLock]:
         if here == run_dir.resolve() or run_dir.resolve() in here.parents:
             raise RunDirError(f"--overwrite cannot move aside {run_dir}: it is (or contains) the current directory. "
                               "Pass a --run-dir below it, or run from elsewhere.")
-        backup = run_dir.with_name(f"{run_dir.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+        backup = run_dir.with_name(f"{run_dir.name}{BACKUP_INFIX}{time.strftime('%Y%m%d-%H%M%S')}")
         try:
             for d in held:  # held (inside the backup) until the new directory is locked
                 locks.append(RunDirLock(d).acquire())

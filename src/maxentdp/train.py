@@ -28,6 +28,7 @@ from .config import MAX_SEED, RESUME_SAFE, Config, structural_fields, validate
 from .errors import CheckpointError, ConfigError, EnvError, EnvFailure, NonFiniteError, RunDirError
 from .logger import EVAL_COLUMNS, MetricsLogger
 from .replay import ReplayBuffer, predicted_nbytes
+from .rundir import default_run_dir, seed_dir, seed_group  # noqa: F401  (api.py uses the last two)
 
 RUN_MARKER = rundir.CONFIG_FILE
 WALL_FILE = rundir.WALL_FILE
@@ -58,10 +59,6 @@ def git_commit() -> dict:
     except (OSError, subprocess.SubprocessError):
         pass
     return {"git_commit": None, "git_dirty": None}
-
-
-def default_run_dir(env_id: str) -> Path:
-    return Path("runs") / f"{env_id.replace('/', '_')}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -192,22 +189,6 @@ def _env_call(env, call: str, *args, **kw):
 SEED_GROUP_MARKER = rundir.SEEDS_FILE
 
 
-def seed_group(run_dir: Path) -> list[int] | None:
-    """The seeds of a multi-seed run directory (``--seeds``), or None for a single run."""
-    path = Path(run_dir) / SEED_GROUP_MARKER
-    if not path.is_file() or (Path(run_dir) / RUN_MARKER).exists():
-        return None
-    try:
-        return [int(s) for s in json.loads(path.read_text())["seeds"]]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise RunDirError(f"{path} is unreadable ({type(e).__name__}); it lists the seeds of a multi-seed run. "
-                          f"Resume the seeds one by one with `maxentdp train --resume {run_dir}/seed<k>`.") from None
-
-
-def seed_dir(parent: Path, seed: int) -> Path:
-    return Path(parent) / f"seed{seed}"
-
-
 def parse_seeds(seeds) -> list[int]:
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
@@ -271,7 +252,7 @@ def _open_seat(given: Config, run_dir: Path) -> _Seat:
 
 def _resume_seat(seat: _Seat, state_template: AgentState, quiet: bool) -> AgentState:
     cfg = seat.cfg
-    meta, state, arrays = ckpt.load_latest(seat.run_dir / "checkpoints", state_template)
+    meta, state, arrays = ckpt.load_latest(seat.run_dir / rundir.CHECKPOINTS_DIR, state_template)
     if cfg.steps < meta["host"]["t"]:
         raise ConfigError(f"--steps={cfg.steps} is below the step {meta['host']['t']} the run already reached. "
                           f"Pass a larger --steps to extend it (or leave --steps out to keep "
@@ -397,7 +378,7 @@ def _train(cfg, run_dir, resume, overrides, overwrite, progress, quiet, sync_tim
                                      "remains.")
             env_meta, env_arrays = envs.get_state(s.env) if with_env else ({}, {})
             arrays = {**s.replay.state_arrays(), **env_arrays, "obs": s.obs}
-            ckpt.save(s.run_dir / "checkpoints", s.h["t"], st, arrays,
+            ckpt.save(s.run_dir / rundir.CHECKPOINTS_DIR, s.h["t"], st, arrays,
                       {"host": s.h, "rng": s.rng.bit_generator.state, "env": env_meta, "config": s.cfg.to_dict()},
                       cfg.keep_checkpoints)
         saved["t"] = h0["t"]
