@@ -1,11 +1,14 @@
 """Experiment files: the shipped grid of the seed's study, overrides, and clear errors for bad files."""
 
 import collections
+import dataclasses
+import json
+from pathlib import Path
 
 import pytest
 
 from maxentdp import experiments
-from maxentdp.cli import build_parser
+from maxentdp.cli import _config_file, build_parser, main
 from maxentdp.config import Config, make_config
 from maxentdp.errors import ConfigError
 
@@ -54,11 +57,78 @@ def test_overrides_and_only():
         experiments.load("quick", only=["Nope-v0"])
 
 
-def test_train_args_reproduce_the_config():
-    for t in experiments.load("seed-table1", only=["HalfCheetah-v5"]).trials + experiments.load("quick").trials:
-        args = build_parser().parse_args(["train", *experiments.train_args(t.config)])
-        given = {k: v for k, v in vars(args).items() if k in Config.__dataclass_fields__ and k != "preset"}
-        assert make_config(args.preset, **given) == t.config
+def train_config(*argv) -> Config:
+    """The configuration `maxentdp train ARGV` starts a new run with (what the command line's dispatch does)."""
+    args = build_parser().parse_args(["train", *argv])
+    given = {k: v for k, v in vars(args).items() if k in Config.__dataclass_fields__ and k != "preset"}
+    preset, given = _config_file(args, given)
+    return make_config(preset, **given)
+
+
+def test_config_file_reproduces_the_config(tmp_path):
+    f = tmp_path / "trial.json"
+    trials = experiments.load("seed-table1", only=["HalfCheetah-v5"]).trials + experiments.load("quick").trials
+    for t in trials + experiments.load("mujoco-100k").trials:
+        experiments.write_config_file(t.config, f)
+        cfg = train_config("--config", str(f))
+        assert cfg == t.config
+        # the run's config.json records the same values, of the same types (a float field stays a float)
+        assert json.dumps(cfg.to_dict()) == json.dumps(t.config.to_dict()) == json.dumps(json.loads(f.read_text()))
+    # options given on the command line override the file's; --seeds replaces its seed; --preset names the preset
+    t = experiments.load("mujoco-100k", only=["Hopper-v5/sac"]).trials[1]
+    experiments.write_config_file(t.config, f)
+    cfg = train_config("--config", str(f), "--steps", "777", "--rnd")
+    assert (cfg.steps, cfg.rnd, cfg.seed, cfg.algo, cfg.preset) == (777, True, t.seed, "sac", "lite")
+    assert cfg == dataclasses.replace(t.config, steps=777, rnd=True)
+    assert train_config("--config", str(f), "--seeds", "3,4").seed == make_config("lite").seed
+    assert train_config("--config", str(f), "--preset", "fast").preset == "fast"
+    # a subset of options, on top of the preset (given in the file or on the command line), and a run's config.json
+    f.write_text(json.dumps({"preset": "fast", "env": "Pendulum-v1", "temperature": 1}))
+    cfg = train_config("--config", str(f))
+    assert cfg == make_config("fast", env="Pendulum-v1", temperature=1.0) and isinstance(cfg.temperature, float)
+    run = tmp_path / "config.json"
+    run.write_text(json.dumps({"config": t.config.to_dict(), "resolved": t.config.resolved().to_dict()}))
+    assert train_config("--config", str(run)) == t.config
+
+
+@pytest.mark.parametrize("text, msg", [
+    ("{not json", "not valid JSON"),
+    ("[1, 2]", "JSON list, not an object"),
+    ('{"stepz": 100}', "'stepz' is not a `maxentdp train` option (did you mean 'steps'?)"),
+    ('{"steps": "100"}', "'steps' is \"100\", but it must be an integer"),
+    ('{"rnd": 1}', "'rnd' is 1, but it must be true or false"),
+    ('{"actor_hidden": [64, "x"]}', "must be a list of integers"),
+    ('{"temperature": true}', "must be a number"),
+    (None, "cannot be read"),
+])
+def test_bad_config_file_is_one_paragraph(tmp_path, capsys, monkeypatch, text, msg):
+    monkeypatch.chdir(tmp_path)
+    f = tmp_path / "c.json"
+    if text is not None:
+        f.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        experiments.read_config_file(f)
+    assert msg in str(e.value) and "\n" not in str(e.value) and str(f) in str(e.value)
+    assert main(["train", "--config", str(f), "--run-dir", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("maxentdp: error: --config") and msg in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "runs").exists()
+
+
+def test_config_file_with_resume_is_refused(tmp_path, capsys):
+    f = tmp_path / "c.json"
+    experiments.write_config_file(make_config("fast"), f)
+    assert main(["train", "--resume", str(tmp_path / "run"), "--config", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert "--config starts a new run" in err and "Traceback" not in err
+
+
+def test_trial_directories_keep_the_sweep_layout(tmp_path):
+    exp = experiments.load("mujoco-100k")
+    t = next(t for t in exp.trials if t.key == "Hopper-v5/vanilla/seed0")
+    assert t.run_dir(tmp_path / "mujoco-100k") == tmp_path / "mujoco-100k" / "Hopper-v5" / "vanilla" / "seed0"
+    t = experiments.Trial("broken_envs:Crashing-v0", "vanilla", 2, make_config("fast"))
+    assert t.run_dir(Path("e")) == Path("e/broken_envs_Crashing-v0/vanilla/seed2")
 
 
 def write(tmp_path, text):
@@ -124,6 +194,8 @@ envs = ["Pendulum-v1"]
     exp = experiments.load(write(tmp_path, text))
     groups = {t.variant: t.config.wandb_group for t in exp.trials}
     assert groups == {"a": "exp", "b": "own"}   # the file's name, unless a group is given
-    for t in exp.trials:   # and each trial's `maxentdp train` command passes it on
-        args = build_parser().parse_args(["train", *experiments.train_args(t.config)])
-        assert args.wandb is True and args.wandb_project == "mine" and args.wandb_group == groups[t.variant]
+    f = tmp_path / "trial.json"
+    for t in exp.trials:   # and each trial's configuration file passes it on to `maxentdp train`
+        experiments.write_config_file(t.config, f)
+        cfg = train_config("--config", str(f))
+        assert cfg.wandb is True and cfg.wandb_project == "mine" and cfg.wandb_group == groups[t.variant]

@@ -1,9 +1,11 @@
 """`maxentdp report` on synthetic run directories with known numbers: table, CSV, figures, safety, CLI."""
 
 import csv
+import itertools
 import json
 import math
 import shutil
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -11,15 +13,29 @@ import numpy as np
 import pytest
 from scipy.stats import trim_mean
 
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
 from maxentdp.agent import Agent
 from maxentdp.cli import main
 from maxentdp.config import Config
 from maxentdp.errors import ConfigError, RunDirError
 from maxentdp.logger import EVAL_COLUMNS
-from maxentdp.report import REPORT_MARKER, build_report, collect_runs, variant_label, variant_name
+from maxentdp.report import REPORT_MARKER, build_report, collect_runs, iqm_ci, variant_label, variant_name
 
 FIXTURE = Path(__file__).parent / "fixtures" / "run_v1"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PACKAGE = Path(__file__).parent.parent / "src" / "maxentdp"
+#: The published numbers, read here without the package's reader (data/paper.toml).
+PAPER = tomllib.loads((PACKAGE / "data" / "paper.toml").read_text())
+
+
+def seed_number(env: str, variant: str) -> tuple:
+    """The seed report's (mean, std) of an environment name and variant, as the data file gives it."""
+    v = PAPER["seed_table1"][env][variant]
+    return v[0], (v[1] if len(v) > 1 else None)
 
 
 def columns(cfg: Config) -> list:
@@ -132,12 +148,13 @@ def test_collect_runs_finds_every_run_and_the_reasons(tree):
 def test_table_numbers(report):
     _, res = report
     rows = rows_by(res)
-    finals = np.array([1, 2, 3, 4, 100.0])
+    finals = np.array([1, 2, 3, 4, 100.0])   # the last evaluations of the tree's five HalfCheetah vanilla seeds
     r = rows[("HalfCheetah-v5", "vanilla")]
-    assert r["n"] == 5 and r["label"] == "Vanilla"
-    assert r["mean"] == pytest.approx(22.0)
-    assert r["std"] == pytest.approx(np.std(finals, ddof=1))
-    assert r["iqm"] == pytest.approx(3.0) == pytest.approx(trim_mean(finals, 0.25))
+    assert r["n"] == 5 and r["label"] == "Vanilla" and r["finals"] == list(finals)
+    assert r["mean"] == pytest.approx(sum(finals) / 5)
+    assert r["std"] == pytest.approx(math.sqrt(sum((x - 22.0) ** 2 for x in finals) / 4))
+    assert r["iqm"] == pytest.approx((2 + 3 + 4) / 3)   # 25% trimmed from each end of 5 values: the middle 3
+    assert r["iqm"] == pytest.approx(trim_mean(finals, 0.25))
     assert r["iqm_lo"] <= 3.0 <= r["iqm_hi"] and r["iqm_lo"] >= 1 and r["iqm_hi"] <= 100
     # these runs are configured for 300 steps, not the seed's 1e6: its numbers are not shown beside them
     # (tests/test_report_study.py checks them beside 1e6-step runs)
@@ -171,12 +188,64 @@ def test_incomplete_and_skipped_are_reported(report):
 
 
 def test_final_evals_averages_the_last_k(tmp_path):
-    make_run(tmp_path / "runs", "a", [(100, 10.0), (200, 20.0), (300, 60.0)], env="Hopper-v5", steps=1_000_000)
-    for k, want in [(1, 60.0), (2, 40.0), (5, 30.0)]:
+    make_run(tmp_path / "runs", "a", [(100, 10.0), (200, 20.0), (300, 60.0)], env="Hopper-v5",
+             steps=PAPER["seed_table1"]["steps"])
+    seed_mean, seed_std = seed_number("Hopper", "vanilla")
+    for k, want in [(1, 60.0), (2, (20 + 60) / 2), (5, (10 + 20 + 60) / 3)]:
         res = build_report(tmp_path / "runs", tmp_path / f"out{k}", final_evals=k, n_bootstrap=100, figures=False)
-        assert res["rows"][0]["mean"] == pytest.approx(want)
-        assert res["rows"][0]["seed_mean"] == 3524.3
-    assert "last 2 evaluations" in (tmp_path / "out2" / "table1.md").read_text()
+        r = res["rows"][0]
+        assert r["mean"] == pytest.approx(want)
+        # configured for the seed report's budget: its numbers are shown beside the run
+        assert (r["seed_mean"], r["seed_std"]) == (seed_mean, seed_std) and r["diff"] == pytest.approx(want - seed_mean)
+    md = (tmp_path / "out2" / "table1.md").read_text()
+    assert "last 2 evaluations" in md and f"| {seed_mean:.1f} ({seed_std:.1f}) | {40 - seed_mean:+.1f} |" in md
+
+
+def test_seed_numbers_come_from_the_data_file(tmp_path):
+    """Every seed number the data file holds is printed beside 1e6-step runs of its task and variant; a UCB row
+    has no std. config's temperatures are the same file's; the file ships in the wheel (package data)."""
+    from maxentdp.config import PAPER_TEMPERATURES, paper_temperature
+    steps = PAPER["seed_table1"]["steps"]
+    tasks = {k: v for k, v in PAPER["seed_table1"].items() if isinstance(v, dict)}
+    assert set(tasks) == {"HalfCheetah", "Swimmer", "Hopper", "Walker2d", "Ant", "Humanoid"}
+    opts = {"vanilla": {}, "rnd": dict(rnd=True), "auto-alpha": dict(auto_alpha=True),
+            "auto-alpha+rnd": dict(auto_alpha=True, rnd=True)}
+    runs = tmp_path / "runs"
+    for task, row in tasks.items():
+        for variant in row:
+            kw = opts.get(variant)
+            if kw is None:   # ucb-<coef>-n<critics>
+                _, coef, critics = variant.split("-")
+                kw = dict(ucb_coef=float(coef), critics=int(critics[1:]))
+            make_run(runs, f"{task}/{variant}", [(100, 1.0)], steps=steps, env=f"{task}-v5", **kw)
+    res = build_report(runs, tmp_path / "out", n_bootstrap=100, figures=False)
+    got = {(r["task"], r["variant"]): (r["seed_mean"], r["seed_std"]) for r in res["rows"]}
+    want = {(f"{t}-v5", v): seed_number(t, v) for t, row in tasks.items() for v in row}
+    assert set(got) == set(want) and len(want) == 30
+    for k, (mean, std) in want.items():
+        assert got[k][0] == mean and (math.isnan(got[k][1]) if std is None else got[k][1] == std)
+    no_std = [v for (_, v), (_, s) in want.items() if s is None]
+    assert no_std and all(v.startswith("ucb-") for v in no_std)
+    assert PAPER_TEMPERATURES == PAPER["temperatures"]
+    assert paper_temperature("Hopper-v5") == PAPER["temperatures"]["Hopper"]
+    pyproject = tomllib.loads((PACKAGE.parent.parent / "pyproject.toml").read_text())
+    patterns = pyproject["tool"]["setuptools"]["package-data"]["maxentdp"]
+    assert any(PACKAGE / "data" / "paper.toml" in PACKAGE.glob(p) for p in patterns)
+
+
+def test_iqm_bootstrap_ci_against_the_exact_bootstrap_distribution():
+    """The percentile CI of the IQM lies where the exact bootstrap distribution (all 5^5 equally likely resamples
+    of 5 seeds, enumerated) puts its 2.5% and 97.5% quantiles; degenerate cases as documented."""
+    x = [1.0, 2.0, 3.0, 4.0, 100.0]
+    dist = np.sort([np.mean(sorted(s)[1:4]) for s in itertools.product(x, repeat=5)])  # IQM of 5 = middle 3
+    lo, hi = iqm_ci(x, n_resamples=20000)
+
+    def quantile(q):
+        return dist[int(q * (len(dist) - 1))]
+    assert quantile(0.015) <= lo <= quantile(0.035) and quantile(0.965) <= hi <= quantile(0.985)
+    assert lo < np.mean(sorted(x)[1:4]) < hi
+    assert iqm_ci([5.0, 5.0, 5.0]) == (5.0, 5.0)
+    assert all(math.isnan(v) for v in iqm_ci([5.0]))
 
 
 def test_csv_parses_back_to_the_same_numbers(report):
@@ -207,7 +276,8 @@ def test_figures_and_report_md(report):
     assert md.splitlines()[0] == REPORT_MARKER
     for name in ("fig1_learning_curves", "fig2_ucb", "fig3_alpha_rnd"):
         assert f"]({name}.png)" in md
-    assert "| HalfCheetah-v5 | Vanilla | 5 | 22.0 (" in md and "10881.7" not in md  # a 300-step budget
+    assert "| HalfCheetah-v5 | Vanilla | 5 | 22.0 (" in md
+    assert f"{seed_number('HalfCheetah', 'vanilla')[0]:.1f}" not in md   # a 300-step budget: no seed numbers
     assert "UCB λ=0.1, N=5" in md and "-v3" in md and "1e6" in md and "ddof = 1" in md
     assert (out / "table1.md").read_text() in md
 

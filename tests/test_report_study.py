@@ -12,13 +12,14 @@ from maxentdp.errors import ConfigError
 from maxentdp.report import build_report, parse_thresholds
 from maxentdp.train import append_wall
 
-from test_report import make_run
+from test_report import PAPER, make_run, seed_number
 
 
 def _tree(root):
-    # Hopper at 1e6 configured steps (incomplete), two seeds; HalfCheetah at 100k, SAC and vanilla
-    make_run(root, "h/s0", [(100, 500.0), (200, 1200.0), (300, 900.0)], env="Hopper-v5", seed=0, steps=1_000_000)
-    make_run(root, "h/s1", [(100, 100.0), (200, 300.0), (300, 400.0)], env="Hopper-v5", seed=1, steps=1_000_000)
+    # Hopper at the seed report's 1e6 configured steps (incomplete), two seeds; HalfCheetah at 300, SAC and vanilla
+    steps = PAPER["seed_table1"]["steps"]
+    make_run(root, "h/s0", [(100, 500.0), (200, 1200.0), (300, 900.0)], env="Hopper-v5", seed=0, steps=steps)
+    make_run(root, "h/s1", [(100, 100.0), (200, 300.0), (300, 400.0)], env="Hopper-v5", seed=1, steps=steps)
     make_run(root, "c/s0", [(100, 2000.0), (200, 3100.0), (300, 3500.0)], env="HalfCheetah-v5", seed=0, steps=300,
              algo="sac")
     make_run(root, "c/v0", [(100, 1000.0), (200, 3000.0), (300, 2500.0)], env="HalfCheetah-v5", seed=0, steps=300)
@@ -35,7 +36,8 @@ def test_seed_numbers_only_at_the_seed_budget_evaluations_csv_and_thresholds(tmp
     res = build_report(tmp_path / "runs", tmp_path / "out", n_bootstrap=100, figures=False,
                        thresholds={"Hopper-v5": 1000, "HalfCheetah-v5": 3000})
     rows = {(r["task"], r["variant"]): r for r in res["rows"]}
-    assert rows[("Hopper-v5", "vanilla")]["seed_mean"] == 3524.3           # configured for 1e6 steps
+    assert rows[("Hopper-v5", "vanilla")]["seed_mean"] == seed_number("Hopper", "vanilla")[0]   # at 1e6 steps
+    assert rows[("Hopper-v5", "vanilla")]["mean"] == pytest.approx((900 + 400) / 2)
     assert math.isnan(rows[("HalfCheetah-v5", "vanilla")]["seed_mean"])   # 300 steps: not comparable
     with open(tmp_path / "out" / "evaluations.csv", newline="") as f:
         ev = list(csv.DictReader(f))

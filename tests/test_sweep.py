@@ -1,17 +1,21 @@
 """`maxentdp sweep` end to end on a tiny grid: local processes (killed midway, rerun) and Ray."""
 
 import csv
+import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
+from maxentdp import experiments, rundir
 from maxentdp.cli import main
-from maxentdp.sweep import reached_step
+from maxentdp.sweep import group_command, reached_step, trial_command
 
 TINY = """
 steps = {steps}
@@ -98,6 +102,11 @@ def test_local_sweep_killed_midway_resumes_retries_and_skips(tmp_path):
     assert "simulated crash" in open(crash["log"]).read()
     log = open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
     assert "resumed from step 100" in log                     # not restarted from scratch
+    # each new trial was started from its configuration file, which holds the trial's configuration
+    conf = base / "configs" / "InvertedPendulum-v5.rnd.seed0.json"
+    assert f"train --config {conf} --run-dir {rnd}" in open(status["InvertedPendulum-v5/rnd/seed0"]["log"]).read()
+    saved = json.loads((rnd / "config.json").read_text())["config"]
+    assert json.loads(conf.read_text()) == saved and saved["rnd"] is True and saved["steps"] == 300
     for rd in (van, rnd):
         assert steps_logged(rd)[-1] == 300
         logged = steps_logged(rd)                             # every step once, in order (eval rows repeat a step)
@@ -192,4 +201,26 @@ def test_list_show_and_dry_run(tmp_path, capsys):
     assert main(["sweep", experiment(tmp_path), "--dry-run", "--runs-dir", str(tmp_path / "r")]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 and all(" new " in ln and "maxentdp train" in ln for ln in lines)
-    assert "--rnd" in lines[1] and not (tmp_path / "r").exists()   # a dry run writes nothing
+    assert "--config" in lines[1] and "rnd=true" in lines[1] and "rnd=true" not in lines[0]
+    assert not (tmp_path / "r").exists()   # a dry run writes nothing (not even the configuration files)
+
+
+def test_layout_and_commands(tmp_path):
+    exp = experiments.load(experiment(tmp_path, extra=CRASH))
+    exp_dir = rundir.experiment_dir(tmp_path / "runs", exp.name)
+    assert exp_dir == (tmp_path / "runs" / "tiny").resolve()
+    van, crash = exp.trials[0], exp.trials[-1]
+    assert van.run_dir(exp_dir) == exp_dir / "InvertedPendulum-v5" / "vanilla" / "seed0"
+    assert crash.run_dir(exp_dir) == exp_dir / "broken_envs_Crashing-v0" / "vanilla" / "seed0"
+    conf = exp_dir / "configs" / "InvertedPendulum-v5.vanilla.seed0.json"
+    assert trial_command(van, exp_dir) == ["train", "--config", str(conf), "--run-dir", str(van.run_dir(exp_dir)),
+                                           "--overwrite", "--no-progress"]
+    group = group_command([van, dataclasses.replace(van, seed=1)], exp_dir)
+    assert group[:5] == ["train", "--config", str(exp_dir / "configs" / "InvertedPendulum-v5.vanilla.seeds.json"),
+                         "--seeds", "0,1"] and group[5:7] == ["--run-dir", str(van.run_dir(exp_dir).parent)]
+    log = rundir.trial_log(exp_dir, crash.env, "vanilla", 0)
+    assert log == exp_dir / "logs" / "broken_envs_Crashing-v0.vanilla.seed0.log"
+    assert not exp_dir.exists()   # commands and names are computed, nothing is written
+    # `maxentdp train` without --run-dir: runs/<env>-<timestamp>
+    name = rundir.default_run_dir("InvertedPendulum-v5")
+    assert name.parent == Path("runs") and re.fullmatch(r"InvertedPendulum-v5-\d{8}-\d{6}", name.name)

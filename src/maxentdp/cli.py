@@ -112,6 +112,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="train several seeds at once (e.g. 0,1,2,3,4) with one vmapped update, one environment "
                          "per seed, into RUN_DIR/seed<k> (each an ordinary run directory); resume them together "
                          "with --resume RUN_DIR")
+    # --- train --config FILE (how a sweep hands a trial its configuration; see _config_file) ---
+    tr.add_argument("--config", metavar="FILE", default=None,
+                    help="start a new run from the options in FILE: a JSON object of option names written with "
+                         "underscores, e.g. {\"env\": \"Hopper-v5\", \"auto_alpha\": true} (a run's config.json "
+                         "works too); options given on the command line override the file")
+    # ---
     add_config_options(tr)
 
     ev = sub.add_parser("eval", help="evaluate the newest checkpoint of a run (best-of-C actions by min target Q)")
@@ -214,6 +220,7 @@ def _dispatch(args) -> int:
     if args.command == "train":
         from .train import EXIT_INTERRUPTED, Interrupted, train
         try:
+            preset, given = _config_file(args, given)
             if args.resume is not None:
                 if args.run_dir is not None and args.run_dir != args.resume:
                     raise ConfigError("Give the run directory once: `maxentdp train --resume RUN_DIR` "
@@ -225,7 +232,7 @@ def _dispatch(args) -> int:
             else:
                 if args.seeds is not None and "seed" in given:
                     raise ConfigError("Give either --seed (one run) or --seeds (several at once), not both.")
-                cfg = make_config(getattr(args, "preset", "paper"), **given)
+                cfg = make_config(preset, **given)
                 train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, progress=not args.no_progress,
                       seeds=args.seeds)
         except Interrupted as e:
@@ -271,8 +278,30 @@ def _dispatch(args) -> int:
     raise AssertionError(args.command)
 
 
+# --- train --config FILE -----------------------------------------------------------------------
+
+def _config_file(args, given: dict) -> tuple[str, dict]:
+    """The preset and options of ``train``: the command line's over those of ``--config FILE`` (if given);
+    the file's seed gives way to ``--seeds``."""
+    preset = getattr(args, "preset", None)
+    if getattr(args, "config", None) is None:
+        return preset or "paper", given
+    from .errors import ConfigError
+    from .experiments import read_config_file
+    if args.resume is not None:
+        raise ConfigError("--config starts a new run; a resumed run keeps the configuration saved in its run "
+                          "directory. Drop --config (or --resume, and pass --run-dir for the new run).")
+    options = read_config_file(args.config)
+    if args.seeds is not None:
+        options.pop("seed", None)
+    file_preset = options.pop("preset", "paper")
+    return preset or file_preset, {**options, **given}
+
+
+# ---------------------------------------------------------------------------------------------------
+
 def _sweep(args) -> int:
-    from . import experiments, sweep
+    from . import experiments, rundir, sweep
     from .errors import ConfigError
     if args.list:
         for name, path in experiments.shipped().items():
@@ -288,12 +317,17 @@ def _sweep(args) -> int:
     exp = experiments.load(args.experiment, seeds=args.seeds, steps=args.steps, preset=args.preset, only=args.only,
                            order=args.order)
     if args.dry_run:
-        exp_dir = (Path(args.runs_dir) / exp.name).resolve()
+        exp_dir = rundir.experiment_dir(args.runs_dir, exp.name)
         for t in exp.trials:
             rd = t.run_dir(exp_dir)
             done = sweep.reached_step(rd)
             state = "done" if done >= t.config.steps else f"resume from {done}" if done else "new"
-            print(f"{t.key:40s} {state:18s} maxentdp {' '.join(sweep.trial_command(t, rd))}")
+            cmd = " ".join(sweep.trial_command(t, exp_dir))
+            if "--config" in cmd:  # a dry run writes no file: say what it would hold beyond the preset
+                changes = experiments.config_changes(t.config)
+                cmd += "  # " + ", ".join(f"{k}={json.dumps(v)}" for k, v in changes.items()
+                                          if k not in ("env", "seed"))
+            print(f"{t.key:40s} {state:18s} maxentdp {cmd}")
         return 0
 
     sweep.stop_on_sigterm()

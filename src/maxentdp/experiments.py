@@ -1,12 +1,15 @@
-"""Experiment files: a TOML grid of tasks x variants x seeds, expanded into validated trials."""
+"""Experiment files: a TOML grid of tasks x variants x seeds, expanded into validated trials; and the
+configuration file that hands a trial its configuration (``maxentdp train --config FILE``)."""
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
 import fnmatch
+import json
 import re
 import sys
+import typing
 from pathlib import Path
 
 if sys.version_info >= (3, 11):
@@ -14,6 +17,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from . import rundir
 from .config import Config, make_config, validate
 from .errors import ConfigError
 
@@ -35,12 +39,7 @@ class Trial:
         return f"{self.env}/{self.variant}/seed{self.seed}"
 
     def run_dir(self, exp_dir: Path) -> Path:
-        return Path(exp_dir) / env_dir(self.env) / self.variant / f"seed{self.seed}"
-
-
-def env_dir(env: str) -> str:
-    """The directory name of an environment id in a sweep's layout."""
-    return env.replace("/", "_").replace(":", "_")
+        return rundir.trial_dir(exp_dir, self.env, self.variant, self.seed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,7 +137,7 @@ def load(name_or_path: str, seeds=None, steps: int | None = None, preset: str | 
         if not isinstance(block, dict) or set(block) - {"envs", "variants"} or not block.get("envs"):
             _fail(path, f"[[grid]] block {i + 1} needs envs = [...] and optionally variants = [...] (nothing else).")
         for e in block["envs"]:
-            if not isinstance(e, str) or env_dir(e) in ("", ".", ".."):
+            if not isinstance(e, str) or rundir.env_dirname(e) in ("", ".", ".."):
                 _fail(path, f"[[grid]] block {i + 1}: env {e!r} is not an environment id (it names a directory "
                             "of the runs, which must stay inside the experiment's directory).")
         names = block.get("variants", list(variants))
@@ -178,21 +177,79 @@ def _matches(pattern: str, env: str, variant: str) -> bool:
     return fnmatch.fnmatchcase(env, env_pat) and fnmatch.fnmatchcase(variant, var_pat or "*")
 
 
-def train_args(cfg: Config) -> list[str]:
-    """The `maxentdp train` options that reproduce ``cfg`` (every field that differs from its preset)."""
+def config_changes(cfg: Config) -> dict:
+    """The fields of ``cfg`` that differ from its preset's (what a trial's variant and options set), for
+    display."""
     base = make_config(cfg.preset)
-    args = ["--preset", cfg.preset]
-    for f in dataclasses.fields(Config):
-        v = getattr(cfg, f.name)
-        if f.name == "preset" or (v == getattr(base, f.name) and f.name not in ("env", "seed", "steps")):
-            continue
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(Config)
+            if f.name != "preset" and getattr(cfg, f.name) != getattr(base, f.name)}
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration files: `maxentdp train --config FILE`
+# --------------------------------------------------------------------------------------------
+
+def write_config_file(cfg: Config, path: Path) -> None:
+    """Write every field of ``cfg`` (preset included) as one JSON object, atomically (`maxentdp train --config`
+    reads it back to the same configuration)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rundir.write_atomic(path, json.dumps(cfg.to_dict(), indent=1) + "\n")
+
+
+def _bad_file(path, what: str) -> ConfigError:
+    return ConfigError(f"--config {path}: {what} A configuration file is one JSON object of `maxentdp train` "
+                       "options written with underscores, e.g. {\"env\": \"Hopper-v5\", \"steps\": 100000, "
+                       "\"auto_alpha\": true} (a sweep writes one per trial; a run's config.json also works); "
+                       "options given on the command line override it.")
+
+
+def _file_value(path, name: str, tp, v):
+    """``v`` as the type argparse gives option ``name`` (float fields accept integers), or a ConfigError."""
+    if typing.get_origin(tp) is typing.Union:
         if v is None:
-            continue
-        opt = "--" + f.name.replace("_", "-")
-        if isinstance(v, bool):
-            args.append(opt if v else "--no-" + f.name.replace("_", "-"))
-        elif isinstance(v, tuple):
-            args += [opt, ",".join(map(str, v))]
-        else:
-            args += [opt, str(v)]
-    return args
+            return None
+        tp = next(a for a in typing.get_args(tp) if a is not type(None))
+    kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, "a list of integers")
+    if tp is bool:
+        ok = isinstance(v, bool)
+    elif tp is int:
+        ok = isinstance(v, int) and not isinstance(v, bool)
+    elif tp is float:
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+        v = float(v) if ok else v
+    elif tp is str:
+        ok = isinstance(v, str)
+    else:  # tuple fields: layer widths
+        ok = isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+        v = tuple(v) if ok else v
+    if not ok:
+        raise _bad_file(path, f"{name!r} is {json.dumps(v)}, but it must be {kind}.")
+    return v
+
+
+def read_config_file(path) -> dict:
+    """The options of a ``train --config`` file as ``{field: value}`` (typed like the command line's), or a
+    one-paragraph ConfigError. The file is a JSON object of :class:`Config` fields (any subset, ``preset``
+    included), or a run's config.json (its ``config`` member is used)."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise _bad_file(path, f"it cannot be read ({getattr(e, 'strerror', None) or e}).") from None
+    try:
+        data = json.loads(text)
+    except ValueError as e:
+        raise _bad_file(path, f"it is not valid JSON ({e}).") from None
+    if isinstance(data, dict) and isinstance(data.get("config"), dict) and "resolved" in data:
+        data = data["config"]  # a run directory's config.json
+    if not isinstance(data, dict):
+        raise _bad_file(path, f"it holds a JSON {type(data).__name__}, not an object.")
+    hints = typing.get_type_hints(Config)
+    out = {}
+    for k, v in data.items():
+        if k not in hints:
+            close = difflib.get_close_matches(str(k), list(hints), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise _bad_file(path, f"{k!r} is not a `maxentdp train` option{hint}.")
+        out[k] = _file_value(path, k, hints[k], v)
+    return out

@@ -1,9 +1,11 @@
 """Run an experiment's trials as `maxentdp train` processes, locally or as Ray tasks; restartable.
 
-Each trial is one ordinary run directory ``RUNS_DIR/<experiment>/<env>/<variant>/seed<k>``. A
-trial whose newest checkpoint reached its step budget is skipped; one with a checkpoint is
-resumed; one that fails is retried (resuming) up to ``retries`` times; a configuration error
-(exit status 2) is not retried. The sweep's own state is only what is on disk, so rerunning the
+Each trial is one ordinary run directory ``RUNS_DIR/<experiment>/<env>/<variant>/seed<k>`` (the layout
+is :mod:`maxentdp.rundir`'s). A new trial gets its configuration as a file, ``configs/<trial>.json`` in the
+experiment's directory, and runs ``maxentdp train --config FILE --run-dir DIR``. A trial whose newest
+checkpoint reached its step budget is skipped; one with a checkpoint is resumed (from the configuration
+saved in its run directory); one that fails is retried (resuming) up to ``retries`` times; a configuration
+error (exit status 2) is not retried. The sweep's own state is only what is on disk, so rerunning the
 same command after a crash, a Ctrl-C or a lost node continues where it stopped. With
 ``vectorize`` the seeds of a task-variant share one ``train --seeds`` process (same directories).
 """
@@ -23,39 +25,42 @@ from pathlib import Path
 from . import checkpoint as ckpt
 from . import rundir
 from .errors import ConfigError, RunDirError
-from .experiments import Experiment, Trial, train_args
-from .report import EVAL_COL, METRICS_FILE, read_metrics
+from .experiments import Experiment, Trial, write_config_file
+from .logger import EVAL_COLUMNS
 
 EXIT_CONFIG = 2          # `maxentdp train` exit status for a user/configuration error (never retried)
 
 
 def reached_step(run_dir: Path) -> int:
     """Step of the newest checkpoint of a run directory (0 when none)."""
-    return ckpt.latest_step(Path(run_dir) / "checkpoints")
+    return ckpt.latest_step(Path(run_dir) / rundir.CHECKPOINTS_DIR)
 
 
-def trial_command(trial: Trial, run_dir: Path) -> list[str]:
-    """`maxentdp train` arguments of a trial: a new run, or a resume when a checkpoint exists."""
+def trial_command(trial: Trial, exp_dir: Path) -> list[str]:
+    """`maxentdp train` arguments of a trial: a new run from its configuration file (see
+    :func:`write_trial_config`), or a resume when a checkpoint exists."""
+    run_dir = trial.run_dir(exp_dir)
     if reached_step(run_dir) > 0:
         return ["train", "--resume", str(run_dir), "--steps", str(trial.config.steps), "--no-progress"]
     # a directory without any checkpoint holds nothing worth keeping but is moved aside, not deleted
-    return ["train", *train_args(trial.config), "--run-dir", str(run_dir), "--overwrite", "--no-progress"]
+    config = rundir.trial_config(exp_dir, trial.env, trial.variant, trial.seed)
+    return ["train", "--config", str(config), "--run-dir", str(run_dir), "--overwrite", "--no-progress"]
 
 
-def group_command(trials: list[Trial], group_dir: Path) -> list[str] | None:
+def group_command(trials: list[Trial], exp_dir: Path) -> list[str] | None:
     """`maxentdp train --seeds` arguments for all seeds of one task-variant (``--vectorize-seeds``).
 
-    A fresh group starts with ``--seeds``; a group written by an earlier ``--seeds`` run with a checkpoint
-    in every seed resumes as a whole; anything else (seeds run or resumed apart) returns None: the seeds
-    then run as separate trials, each of which is an ordinary run directory.
+    A fresh group starts with ``--seeds`` from the group's configuration file; a group written by an earlier
+    ``--seeds`` run with a checkpoint in every seed resumes as a whole; anything else (seeds run or resumed
+    apart) returns None: the seeds then run as separate trials, each of which is an ordinary run directory.
     """
-    from .train import SEED_GROUP_MARKER, seed_group
     seeds = [t.seed for t in trials]
     steps = trials[0].config.steps
-    dirs = [t.run_dir(group_dir.parent.parent) for t in trials]
-    if (group_dir / SEED_GROUP_MARKER).is_file():
+    dirs = [t.run_dir(exp_dir) for t in trials]
+    group_dir = dirs[0].parent
+    if (group_dir / rundir.SEEDS_FILE).is_file():
         try:
-            same = seed_group(group_dir) == seeds
+            same = rundir.seed_group(group_dir) == seeds
         except RunDirError:  # an unreadable seeds.json: run the seeds apart
             same = False
         if same and all(reached_step(d) > 0 for d in dirs):
@@ -63,13 +68,21 @@ def group_command(trials: list[Trial], group_dir: Path) -> list[str] | None:
         return None
     if group_dir.exists() and not rundir.is_empty(group_dir):
         return None
-    args = train_args(trials[0].config)
-    i = args.index("--seed")
-    return ["train", *args[:i], *args[i + 2:], "--seeds", ",".join(map(str, seeds)), "--run-dir", str(group_dir),
+    config = rundir.trial_config(exp_dir, trials[0].env, trials[0].variant)
+    return ["train", "--config", str(config), "--seeds", ",".join(map(str, seeds)), "--run-dir", str(group_dir),
             "--no-progress"]
 
 
-STOP_FILE = ".stop"  # in a sweep's logs directory: its running Ray trials stop (checkpoint) when it appears
+def write_trial_config(unit: list[Trial], exp_dir: Path) -> Path:
+    """Write the configuration file that :func:`trial_command` (one trial) or :func:`group_command` (the
+    seeds of one task-variant: the first seed's configuration, whose seed ``--seeds`` replaces) pass."""
+    t = unit[0]
+    path = rundir.trial_config(exp_dir, t.env, t.variant, t.seed if len(unit) == 1 else None)
+    write_config_file(t.config, path)
+    return path
+
+
+STOP_FILE = rundir.STOP_FILE  # in a sweep's logs directory: its running Ray trials stop when it appears
 
 
 def run_trial_process(args: list[str], log_path: str, procs: set | None = None, stop_file: str | None = None) -> int:
@@ -227,11 +240,11 @@ class RayBackend:
 def trial_progress(run_dir: Path) -> tuple[int, float]:
     """(step of the newest row, newest evaluation return) of a running trial's metrics.csv."""
     try:
-        m = read_metrics(Path(run_dir) / METRICS_FILE)
+        m = rundir.read_metrics(run_dir)
     except (OSError, ValueError):
         return 0, float("nan")
     step = max((int(v[0][-1]) for v in m.values() if len(v[0])), default=0)
-    ev = m.get(EVAL_COL)
+    ev = m.get(EVAL_COLUMNS[0])
     return step, float(ev[1][-1]) if ev is not None and len(ev[1]) else float("nan")
 
 
@@ -241,17 +254,15 @@ def final_eval(run_dir: Path) -> float:
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    rundir.write_atomic(path, json.dumps(obj, indent=1))
 
 
 def _save_experiment_copy(exp: Experiment, exp_dir: Path) -> None:
     """Keep the experiment file with its runs; a changed file is stored beside, never over, the old."""
     text = exp.path.read_text()
-    dst = exp_dir / "experiment.toml"
+    dst = exp_dir / rundir.EXPERIMENT_COPY
     if dst.exists() and dst.read_text() != text:
-        dst = exp_dir / f"experiment.{time.strftime('%Y%m%d-%H%M%S')}.toml"
+        dst = dst.with_name(f"{dst.stem}.{time.strftime('%Y%m%d-%H%M%S')}{dst.suffix}")
         print(f"note: {exp.path} differs from the copy kept with these runs; this version is saved as {dst.name}",
               file=sys.stderr)
     if not dst.exists():
@@ -259,8 +270,7 @@ def _save_experiment_copy(exp: Experiment, exp_dir: Path) -> None:
 
 
 def _log_path(exp_dir: Path, t: Trial, group: bool = False) -> Path:
-    name = f"{t.env.replace('/', '_')}.{t.variant}.{'seeds' if group else f'seed{t.seed}'}.log"
-    return exp_dir / "logs" / name
+    return rundir.trial_log(exp_dir, t.env, t.variant, None if group else t.seed)
 
 
 def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel: int = 1, retries: int = 2,
@@ -279,17 +289,17 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
         raise ConfigError(f"Invalid sweep resources (--parallel={parallel}, --retries={retries}, --cpus-per-trial="
                           f"{cpus}, --gpus-per-trial={gpus}, --heartbeat={heartbeat_s}): use --parallel >= 1, "
                           "--heartbeat > 0 and non-negative others.")
-    exp_dir = (Path(runs_dir) / exp.name).resolve()
+    exp_dir = rundir.experiment_dir(runs_dir, exp.name)
     exp_dir.mkdir(parents=True, exist_ok=True)
     _save_experiment_copy(exp, exp_dir)
-    status_path = exp_dir / "sweep.json"
+    status_path = exp_dir / rundir.SWEEP_FILE
     records = {}
     todo = []
     for t in exp.trials:
         rd = t.run_dir(exp_dir)
         rec = {"env": t.env, "variant": t.variant, "seed": t.seed, "steps": t.config.steps, "run_dir": str(rd),
                "log": str(_log_path(exp_dir, t)), "attempts": 0, "status": "pending", "exit": None}
-        if reached_step(rd) >= t.config.steps and (rd / "config.json").exists():
+        if reached_step(rd) >= t.config.steps and rundir.is_run_dir(rd):
             rec["status"] = "done (skipped)"
             rec["final_eval"] = final_eval(rd)
         else:
@@ -311,7 +321,7 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
     if not quiet:
         print(f"sweep {exp.name}: {len(exp.trials)} trials, {len(exp.trials) - len(todo)} already done, "
               f"{len(todo)} to run ({backend}{f', {parallel} at a time' if backend == 'local' else ''}"
-              f"{', seeds vectorised' if vectorize else ''}); logs in {exp_dir / 'logs'}", file=sys.stderr)
+              f"{', seeds vectorised' if vectorize else ''}); logs in {exp_dir / rundir.LOGS_DIR}", file=sys.stderr)
     if not todo:
         return records
     be = LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus)
@@ -321,13 +331,15 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
     def submit(unit):
         args, log = None, _log_path(exp_dir, unit[0])
         if len(unit) > 1:
-            args = group_command(unit, unit[0].run_dir(exp_dir).parent)
+            args = group_command(unit, exp_dir)
             if args is None:  # seeds in different states: run them apart
                 queue.extend([t] for t in unit)
                 return
             log = _log_path(exp_dir, unit[0], group=True)
         else:
-            args = trial_command(unit[0], unit[0].run_dir(exp_dir))
+            args = trial_command(unit[0], exp_dir)
+        if "--config" in args:
+            write_trial_config(unit, exp_dir)
         for t in unit:
             rec = records[t.key]
             rec["attempts"] += 1
@@ -370,7 +382,7 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
                     rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.time() - started[t.key], 1)
                     rd = Path(rec["run_dir"])
                     if rd.is_dir() and rundir.holder(rd) is None:  # (not into a directory another process writes)
-                        _write_json(rd / "trial.json", {"experiment": exp.name, "env": t.env, "variant": t.variant,
+                        _write_json(rd / rundir.TRIAL_FILE, {"experiment": exp.name, "env": t.env, "variant": t.variant,
                                                         "seed": t.seed, "steps": t.config.steps})
                     if rc == 0 and reached_step(rd) >= t.config.steps:
                         rec["status"] = "done"
