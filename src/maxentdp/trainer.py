@@ -34,6 +34,7 @@ from .errors import CheckpointError, ConfigError, EnvError, EnvFailure, NonFinit
 from .learner import AgentState, Learner
 from .logger import EVAL_COLUMNS, MetricsLogger
 from .replay import ReplayBuffer, predicted_nbytes
+from .rundir import default_run_dir, seed_dir, seed_group  # noqa: F401  (api.py uses the last two)
 
 RUN_MARKER = rundir.CONFIG_FILE
 WALL_FILE = rundir.WALL_FILE
@@ -70,10 +71,6 @@ def git_commit() -> dict:
     except (OSError, subprocess.SubprocessError):
         pass
     return {"git_commit": None, "git_dirty": None}
-
-
-def default_run_dir(env_id: str) -> Path:
-    return Path("runs") / f"{env_id.replace('/', '_')}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -203,22 +200,6 @@ def _env_call(env, call: str, *args, **kw):
 
 
 SEED_GROUP_MARKER = rundir.SEEDS_FILE
-
-
-def seed_group(run_dir: Path) -> list[int] | None:
-    """The seeds of a multi-seed run directory (``--seeds``), or None for a single run."""
-    path = Path(run_dir) / SEED_GROUP_MARKER
-    if not path.is_file() or (Path(run_dir) / RUN_MARKER).exists():
-        return None
-    try:
-        return [int(s) for s in json.loads(path.read_text())["seeds"]]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise RunDirError(f"{path} is unreadable ({type(e).__name__}); it lists the seeds of a multi-seed run. "
-                          f"Resume the seeds one by one with `maxentdp train --resume {run_dir}/seed<k>`.") from None
-
-
-def seed_dir(parent: Path, seed: int) -> Path:
-    return Path(parent) / f"seed{seed}"
 
 
 def parse_seeds(seeds) -> list[int]:
