@@ -5,7 +5,7 @@ import re
 import subprocess
 from pathlib import Path
 
-from maxentdp import docs_tables
+from maxentdp import config, docs_tables
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 
@@ -19,10 +19,21 @@ def test_readme_options_table_is_current():
 
 def test_table_lists_every_option_and_preset_value():
     table = docs_tables.options_table()
-    assert "| `--qne-candidates` | 500 | 32 | 32 |" in table       # paper, lite, fast
+    assert "| `--qne-candidates` | 500 | 32 | 32 | integer ≥ 1 |  |" in table  # paper, lite, fast, accepts, resume
     assert "| `--logprob-samples` | 50 | 2 | 4 |" in table
-    assert "| `--logprob-rule` | paper | midpoint |  |" in table
-    assert table.count("\n") == len(docs_tables.Config.__dataclass_fields__) + 1
+    assert "| `--logprob-rule` | paper | midpoint |  | paper, midpoint |  |" in table
+    assert "| `--eval-episodes` | 10 |  | 5 | integer ≥ 0 | yes |" in table
+    assert "| `--start-steps` | 10000 | 5000 | 1000 | integer ≥ 0; < --steps; 0 or ≥ --batch-size |  |" in table
+    rows = [line for line in table.splitlines() if line.startswith("| `--")]
+    assert [r.split("`")[1] for r in rows] == [o.flag for g in config.GROUPS for o in config.options() if o.group == g]
+    assert len(rows) == len(docs_tables.Config.__dataclass_fields__)
+    # one table per --help group, in that order; every row as many cells as its header
+    assert re.findall(r"^### (.+)$", table, flags=re.M) == [g[0].upper() + g[1:] for g in config.GROUPS]
+    for line in table.splitlines():
+        if line.startswith("|"):
+            assert len(re.split(r"(?<!\\)\|", line)) == 9, line
+    resume = {r.split("`")[1] for r in rows if r.split(" | ")[-2] == "yes"}
+    assert resume == {"--" + n.replace("_", "-") for n in config.RESUME_SAFE} and "--steps" in resume
 
 
 # --------------------------------------------------------------------------------------------

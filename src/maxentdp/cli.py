@@ -11,7 +11,7 @@ import typing
 from pathlib import Path
 
 from . import __version__
-from .config import PRESETS, Config, make_config
+from .config import GROUPS, PRESETS, Config, make_config, options
 from .errors import UserError
 
 _SKIP = {"preset"}  # handled separately
@@ -39,44 +39,27 @@ def _field_type(tp):
 
 
 def add_config_options(p: argparse.ArgumentParser) -> None:
+    """One option per :class:`Config` field, in the ``--help`` group it declares (``config.GROUPS`` order)."""
     hints = typing.get_type_hints(Config)
-    groups = {}
-    for f in dataclasses.fields(Config):
-        if f.name in _SKIP:
-            continue
-        tp = _field_type(hints[f.name])
-        default = f.default
-        help_ = f.metadata["help"] + (f" [paper: {','.join(map(str, default)) if isinstance(default, tuple) else default}]")
-        opt = "--" + f.name.replace("_", "-")
-        kw = dict(dest=f.name, default=argparse.SUPPRESS, help=help_)
+    groups = {g: p.add_argument_group(g) for g in GROUPS if any(o.group == g for o in options())}
+    for o in options():
+        tp = _field_type(hints[o.name])
+        default = ",".join(map(str, o.default)) if isinstance(o.default, tuple) else o.default
+        kw = dict(dest=o.name, default=argparse.SUPPRESS, help=f"{o.help} [paper: {default}]")
         if tp is bool:
             kw["action"] = argparse.BooleanOptionalAction
+        elif o.choices:
+            kw.update(type=tp, choices=o.choices)
         else:
-            kw["type"] = tp
-            kw["metavar"] = {int: "INT", float: "X", str: "STR"}.get(tp, "INTS")
-            if f.metadata.get("choices"):
-                kw["choices"] = f.metadata["choices"]
-                kw.pop("metavar")
-        section = _section(f.name)
-        if section not in groups:
-            groups[section] = p.add_argument_group(section)
-        groups[section].add_argument(opt, **kw)
+            kw.update(type=tp, metavar={int: "INT", float: "X", str: "STR"}.get(tp, "INTS"))
+        groups[o.group].add_argument(o.flag, **kw)
 
 
-def _section(name: str) -> str:
-    for prefix, sec in [("video", "videos and Weights & Biases"), ("wandb", "videos and Weights & Biases"),
-                        ("rnd", "RND exploration"), ("ucb", "UCB exploration"), ("critic", "critics"),
-                        ("eval", "evaluation, logging and checkpoints"), ("log", "evaluation, logging and checkpoints"),
-                        ("checkpoint", "evaluation, logging and checkpoints"),
-                        ("keep", "evaluation, logging and checkpoints")]:
-        if name.startswith(prefix):
-            return sec
-    if name in ("temperature", "auto_alpha", "target_entropy", "alpha_lr", "entropy_backup"):
-        return "temperature"
-    if name in ("diffusion_steps", "qne_candidates", "actor_target", "logprob_samples", "logprob_steps",
-                "logprob_rule", "actor_hidden", "time_hidden", "fourier_features", "actor_lr", "actor_lr_decay_steps"):
-        return "diffusion policy"
-    return "run and optimisation"
+def resume_help() -> str:
+    """The ``--resume`` help: what a resumed run may change (the options declared resume-safe)."""
+    flags = [o.flag for o in options() if o.resume_safe]
+    return ("continue the run in RUN_DIR from its newest valid checkpoint (only " + ", ".join(flags[:-1])
+            + f" and {flags[-1]} may change)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,15 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
               maxentdp train --env HalfCheetah-v5
               maxentdp train --env InvertedPendulum-v5 --preset fast --steps 10000 --run-dir runs/ip
               maxentdp train --resume runs/ip [--steps 20000]"""))
-    tr.add_argument("--preset", choices=sorted(PRESETS), default=argparse.SUPPRESS,
-                    help="configuration the other options start from: 'paper' (the paper exactly, default), 'lite' "
-                         "(the paper's algorithm with cheaper estimators, ~13x cheaper updates, for MuJoCo on a "
-                         "CPU) or 'fast' (tiny, for toy tasks and tests); see the README's Presets")
     tr.add_argument("--run-dir", default=None, help="output directory (default runs/<env>-<timestamp>)")
-    tr.add_argument("--resume", metavar="RUN_DIR", default=None,
-                    help="continue the run in RUN_DIR from its newest valid checkpoint (only --steps, --eval-every, "
-                         "--eval-episodes, --eval-candidates, --log-every, --checkpoint-every, "
-                         "--keep-checkpoints and the video and W&B options may change)")
+    tr.add_argument("--resume", metavar="RUN_DIR", default=None, help=resume_help())
     tr.add_argument("--overwrite", action="store_true",
                     help="if --run-dir exists, move it aside (renamed to <dir>.old-<timestamp>) and start afresh")
     tr.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -153,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                           "failed (default 2)")
     sw.add_argument("--vectorize-seeds", action="store_true",
                     help="run the seeds of each task-variant as one `train --seeds` process (one vmapped update; "
-                         "the same run directories): fewer processes and compilations; meant for GPUs, not faster on a CPU")
+                         "the same run directories): fewer processes and compilations; meant for GPUs, not faster "
+                         "on a CPU")
     sw.add_argument("--seeds", type=_seeds, default=None, metavar="INTS", help="override the experiment's seeds")
     sw.add_argument("--steps", type=int, default=None, help="override the experiment's step budget")
     sw.add_argument("--preset", choices=sorted(PRESETS), default=None, help="override the experiment's preset")

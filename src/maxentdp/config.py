@@ -1,9 +1,13 @@
-"""Typed, documented configuration and presets.
+"""Typed, documented configuration and presets, declared once.
 
-Every field of :class:`Config` is one command-line option (``--field-name``) whose help text is
-the field's ``help`` metadata.  ``paper`` is the MaxEntDP paper's configuration exactly (the
-equations and defaults of ``docs/algorithm.md``); ``lite`` and ``fast`` are measured cheaper
-configurations (see ``benchmarks/RESULTS.md``).
+Every field of :class:`Config` is one command-line option (``--field-name``) and declares, beside its
+default, its help text, its ``--help`` group, the values it accepts (:class:`Bounds` or ``choices``),
+whether it is structural (shapes the networks) and whether ``--resume`` may change it. From that come
+:func:`validate`, :data:`RESUME_SAFE`, the command line's argument groups (``cli.add_config_options``) and
+the README's options table (``docs_tables``); the few rules between options are :data:`RELATIONS`.
+``paper`` is the MaxEntDP paper's configuration exactly (the equations and defaults of
+``docs/algorithm.md``); ``lite`` and ``fast`` are measured cheaper configurations (see
+``benchmarks/RESULTS.md``).
 """
 
 from __future__ import annotations
@@ -11,14 +15,9 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional, Union
 
 from .errors import ConfigError
-
-
-def _f(default, help: str, structural: bool = False, **kw):
-    return field(default=default, metadata={"help": help, "structural": structural, **kw})
-
 
 # Temperatures found by the MaxEntDP authors (Dong et al. 2025; the seed's "Vanilla" rows;
 # docs/algorithm.md §7), keyed by the environment name without its version suffix.
@@ -40,6 +39,14 @@ MAX_SEED = 2**32 - 1
 #: ``--matmul-precision`` values (``networks.matmul_precision`` says what each computes).
 MATMUL_PRECISIONS = ("float32", "tensorfloat32", "bfloat16")
 
+#: ``--algo`` values.
+ALGOS = ("maxentdp", "sac")
+
+
+def algorithms() -> tuple:
+    """The ``--algo`` choices. (The policy registry, ``policies.POLICIES``, will supply them: its keys.)"""
+    return ALGOS
+
 
 def env_base_name(env_id: str) -> str:
     """``"HalfCheetah-v5" -> "HalfCheetah"``."""
@@ -50,90 +57,274 @@ def paper_temperature(env_id: str) -> Optional[float]:
     return PAPER_TEMPERATURES.get(env_base_name(env_id))
 
 
+# Changes from the paper configuration, measured on InvertedPendulum-v5 (benchmarks/RESULTS.md).
+PRESETS = {
+    "paper": {},
+    # The paper's algorithm, networks, batch and update ratio with the cheaper estimators that the
+    # fidelity table of benchmarks/RESULTS.md ("lite") says lose least for their cost (measured on a
+    # trained Hopper-v5 policy; the update is ~12x cheaper than paper's on HalfCheetah-v5); for 1e5-step
+    # MuJoCo runs on a CPU. Warm-up 5k steps (of a 1e5 budget) and evaluation/checkpoints every 5k.
+    "lite": dict(
+        start_steps=5_000,
+        qne_candidates=32,
+        logprob_samples=2,
+        logprob_steps=10,
+        logprob_rule="midpoint",
+        eval_every=5_000,
+        checkpoint_every=5_000,
+    ),
+    "fast": dict(
+        updates_per_step=2,
+        start_steps=1_000,
+        batch_size=128,
+        qne_candidates=32,
+        logprob_samples=4,
+        logprob_steps=10,
+        eval_every=2_000,
+        eval_episodes=5,
+        checkpoint_every=2_000,
+        log_every=500,
+    ),
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# How an option is declared
+# ----------------------------------------------------------------------------------------------
+
+#: The ``--help`` groups, in the order ``maxentdp train --help`` and the README show them.
+RUN, TEMPERATURE, DIFFUSION, CRITICS, RND, UCB, EVALUATION, TRACKING = GROUPS = (
+    "run and optimisation", "temperature", "diffusion policy", "critics", "RND exploration", "UCB exploration",
+    "evaluation, logging and checkpoints", "videos and Weights & Biases")
+
+
+def _num(x) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """The values one option accepts. ``kind``: ``"int"`` (an integer, not a bool), ``"number"`` (a finite
+    int or float), ``"ints"`` (a non-empty tuple of positive integers) or ``"name"`` (a non-blank string).
+    Numbers lie between ``lo`` and ``hi`` (``None``: unbounded; ``*_open``: the end excluded); ``even``
+    (the reason, e.g. "cos and sin halves") asks for an even integer. A refusal reads
+    ``"{what} must be ..."`` followed by ``fix``."""
+
+    kind: str
+    lo: Optional[float] = None
+    hi: Optional[float] = None
+    lo_open: bool = False
+    hi_open: bool = False
+    even: Optional[str] = None
+    what: str = "it"
+    fix: str = ""
+
+    def _typed(self, v) -> bool:
+        if self.kind == "int":
+            return isinstance(v, int) and not isinstance(v, bool)
+        if self.kind == "number":
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if self.kind == "ints":
+            return (isinstance(v, tuple) and len(v) >= 1
+                    and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v))
+        if self.kind == "name":
+            return isinstance(v, str) and bool(v.strip())
+        raise AssertionError(self.kind)
+
+    def _in_range(self, v) -> bool:
+        lo_ok = self.lo is None or (v > self.lo if self.lo_open else v >= self.lo)
+        hi_ok = self.hi is None or (v < self.hi if self.hi_open else v <= self.hi)
+        return lo_ok and hi_ok
+
+    def problem(self, v) -> Optional[tuple[str, str]]:
+        """``(why, fix)`` when ``v`` is not accepted, else None."""
+        if not (self._typed(v) and (self.kind not in ("int", "number") or self._in_range(v))):
+            return self.why(), self.fix
+        if self.even and v % 2:
+            return f"{self.what} must be even ({self.even})", "Pass an even number."
+        return None
+
+    def why(self) -> str:
+        w, lo, hi = self.what, self.lo, self.hi
+        if self.kind == "ints":
+            return f"{w} must be a non-empty list of positive integers"
+        if self.kind == "name":
+            return f"{w} must be a non-empty name"
+        if self.kind == "int":
+            if hi is not None:
+                return f"{w} must be an integer from {lo} to {hi}"
+            return {1: f"{w} must be a positive integer", 0: f"{w} must be a non-negative integer"}.get(
+                lo, f"{w} must be an integer of at least {lo}")
+        if lo is not None and hi is not None:
+            return f"{w} must lie in {'(' if self.lo_open else '['}{_num(lo)}, {_num(hi)}{')' if self.hi_open else ']'}"
+        if lo == 0 and hi is None:
+            return f"{w} must be a {'positive' if self.lo_open else 'non-negative'} finite number"
+        if lo is None and hi is None:
+            return f"{w} must be a finite number"
+        op, x = (">" if self.lo_open else "≥", lo) if lo is not None else ("<" if self.hi_open else "≤", hi)
+        return f"{w} must be a finite number {op} {_num(x)}"
+
+    def describe(self) -> str:
+        """The accepted values in a few words (the README's options table)."""
+        if self.kind == "ints":
+            return "comma-separated integers ≥ 1"
+        if self.kind == "name":
+            return "non-empty text"
+        noun = ("even " if self.even else "") + ("integer" if self.kind == "int" else "number")
+        if self.lo is not None and self.hi is not None:
+            return (f"{noun} in {'(' if self.lo_open else '['}{_num(self.lo)}, {_num(self.hi)}"
+                    f"{')' if self.hi_open else ']'}")
+        noun = noun if self.kind == "int" else f"finite {noun}"
+        if self.lo is not None:
+            return f"{noun} {'>' if self.lo_open else '≥'} {_num(self.lo)}"
+        if self.hi is not None:
+            return f"{noun} {'<' if self.hi_open else '≤'} {_num(self.hi)}"
+        return noun
+
+
+def integer(lo: int = 1, hi: Optional[int] = None, *, what: str = "it", fix: Optional[str] = None,
+            even: Optional[str] = None) -> Bounds:
+    return Bounds("int", lo, hi, even=even, what=what,
+                  fix=f"Pass a whole number of at least {lo}." if fix is None else fix)
+
+
+def number(lo: Optional[float] = None, hi: Optional[float] = None, *, lo_open: bool = False,
+           hi_open: bool = False, what: str = "it", fix: str) -> Bounds:
+    return Bounds("number", lo, hi, lo_open, hi_open, what=what, fix=fix)
+
+
+POSITIVE = integer(1)
+LEARNING_RATE = number(0, lo_open=True, what="a learning rate", fix="The paper uses 3e-4.")
+EXPLORATION_COEF = number(0, what="an exploration coefficient", fix="Pass 0 to turn it off.")
+HIDDEN_SIZES = Bounds("ints", what="hidden sizes", fix="For example 256,256.")
+
+Choices = Union[tuple, Callable[[], tuple], None]
+
+
+def _opt(default, help: str, group: str, bounds: Optional[Bounds] = None, *, choices: Choices = None,
+         structural: bool = False, resume: bool = False):
+    """One option: its default, ``--help`` text and group, accepted values (``bounds`` or ``choices``: a
+    tuple, or a function returning one), whether it is structural and whether ``--resume`` may change it."""
+    if group not in GROUPS:
+        raise AssertionError(f"unknown option group {group!r}")
+    return field(default=default, metadata={"help": help, "group": group, "bounds": bounds, "choices": choices,
+                                            "structural": structural, "resume": resume})
+
+
 @dataclass(frozen=True)
 class Config:
     # --- run --------------------------------------------------------------------------------
-    env: str = _f("HalfCheetah-v5", "Gymnasium environment id (any env with a Box action space).", True)
-    seed: int = _f(0, "Random seed; fixes networks, replay sampling, exploration and environment resets.")
-    steps: int = _f(1_000_000, "Total environment steps of the run (the paper uses 1e6).")
-    start_steps: int = _f(10_000, "Uniformly random warm-up steps before learning starts.")
-    algo: str = _f("maxentdp", "Algorithm: 'maxentdp' (diffusion policy) or 'sac' (tanh-Gaussian SAC baseline with "
-                               "automatic temperature, the same critics, replay, RND and UCB).", True,
-                   choices=("maxentdp", "sac"))
+    env: str = _opt("HalfCheetah-v5", "Gymnasium environment id (any env with a Box action space).", RUN,
+                    structural=True)
+    seed: int = _opt(0, "Random seed; fixes networks, replay sampling, exploration and environment resets.", RUN,
+                     integer(0, MAX_SEED, what="a seed", fix="For example --seed 0."))
+    steps: int = _opt(1_000_000, "Total environment steps of the run (the paper uses 1e6).", RUN, POSITIVE,
+                      resume=True)
+    start_steps: int = _opt(10_000, "Uniformly random warm-up steps before learning starts.", RUN,
+                            integer(0, fix="Pass 0 to start learning at once."))
+    algo: str = _opt("maxentdp", "Algorithm: 'maxentdp' (diffusion policy) or 'sac' (tanh-Gaussian SAC baseline "
+                                 "with automatic temperature, the same critics, replay, RND and UCB).", RUN,
+                     choices=algorithms, structural=True)
     # --- optimisation ---------------------------------------------------------------------------
-    batch_size: int = _f(256, "Replay minibatch size of every update.")
-    updates_per_step: int = _f(1, "Gradient updates per environment step after warm-up (update-to-data ratio; the paper uses 1).")
-    buffer_size: Optional[int] = _f(None, "Replay capacity in transitions (default: --steps, as in the paper).")
-    gamma: float = _f(0.99, "Discount factor.")
-    tau: float = _f(0.005, "Polyak averaging rate of the target critics.")
-    critic_lr: float = _f(3e-4, "Adam learning rate of the critics.")
-    actor_lr: float = _f(3e-4, "Initial Adam learning rate of the noise network (cosine-decayed).")
-    actor_lr_decay_steps: int = _f(2_000_000, "Updates over which the actor learning rate decays to 0 (cosine).")
+    batch_size: int = _opt(256, "Replay minibatch size of every update.", RUN, POSITIVE)
+    updates_per_step: int = _opt(1, "Gradient updates per environment step after warm-up (update-to-data ratio; "
+                                    "the paper uses 1).", RUN, POSITIVE)
+    buffer_size: Optional[int] = _opt(None, "Replay capacity in transitions (default: --steps, as in the paper).",
+                                      RUN)  # at least --batch-size: RELATIONS
+    gamma: float = _opt(0.99, "Discount factor.", RUN, number(0, 1, fix="The paper uses 0.99."))
+    tau: float = _opt(0.005, "Polyak averaging rate of the target critics.", RUN,
+                      number(0, 1, lo_open=True, fix="The paper uses 0.005."))
+    critic_lr: float = _opt(3e-4, "Adam learning rate of the critics.", CRITICS, LEARNING_RATE)
+    actor_lr: float = _opt(3e-4, "Initial Adam learning rate of the noise network (cosine-decayed).", DIFFUSION,
+                           LEARNING_RATE)
+    actor_lr_decay_steps: int = _opt(2_000_000, "Updates over which the actor learning rate decays to 0 (cosine).",
+                                     DIFFUSION, POSITIVE)
     # --- temperature ----------------------------------------------------------------------------
-    temperature: Optional[float] = _f(
+    temperature: Optional[float] = _opt(
         None, "Entropy temperature alpha (default: the paper's per-environment value, "
-              f"{DEFAULT_TEMPERATURE} for other environments). Initial value when --auto-alpha is on.")
-    entropy_backup: bool = _f(True, "Subtract alpha*log pi(a'|s') in the critic target (docs/algorithm.md §4).",
-                              True)
-    auto_alpha: bool = _f(False, "Learn the temperature SAC-style to reach --target-entropy (seed Eq. 8).", True)
-    target_entropy: Optional[float] = _f(None, "Target entropy of --auto-alpha (default: -dim(A)).")
-    alpha_lr: float = _f(3e-4, "Adam learning rate of log alpha under --auto-alpha.")
+              f"{DEFAULT_TEMPERATURE} for other environments). Initial value when --auto-alpha is on.", TEMPERATURE,
+        number(0, lo_open=True, what="the temperature", fix="For example 0.05."))
+    entropy_backup: bool = _opt(True, "Subtract alpha*log pi(a'|s') in the critic target (docs/algorithm.md §4).",
+                                TEMPERATURE, structural=True)
+    auto_alpha: bool = _opt(False, "Learn the temperature SAC-style to reach --target-entropy (seed Eq. 8).",
+                            TEMPERATURE, structural=True)
+    target_entropy: Optional[float] = _opt(None, "Target entropy of --auto-alpha (default: -dim(A)).", TEMPERATURE,
+                                           number(what="the target entropy", fix="Leave it out for -dim(A)."))
+    alpha_lr: float = _opt(3e-4, "Adam learning rate of log alpha under --auto-alpha.", TEMPERATURE, LEARNING_RATE)
     # --- diffusion policy -----------------------------------------------------------------------
-    diffusion_steps: int = _f(20, "T: DDPM sampling steps of the policy.", True)
-    qne_candidates: int = _f(500, "K: candidate actions of Q-weighted noise estimation (docs/algorithm.md §5).")
-    actor_target: str = _f("qne", "Noise target of the actor loss: qne (the paper), qsm or idem.", True,
-                           choices=("qne", "qsm", "idem"))
-    logprob_samples: int = _f(50, "N: noise samples per grid step of the log-probability estimate "
-                                  "(docs/algorithm.md §6).")
-    logprob_steps: int = _f(20, "Grid steps of the log-probability estimate (the paper uses 20; "
-                                "docs/algorithm.md §6).")
-    logprob_rule: str = _f("paper", "Quadrature of Eq. 7: 'paper' (each interval at one end, the seed's rule) or "
-                                    "'midpoint' (midpoints of an even log-SNR grid; far less biased).",
-                           choices=("paper", "midpoint"))
-    actor_hidden: tuple = _f((256, 256), "Hidden sizes of the noise-prediction MLP.", True)
-    time_hidden: tuple = _f((128, 128), "Hidden sizes of the time-embedding MLP.", True)
-    fourier_features: int = _f(64, "Outputs of the learnable Fourier time features (cos and sin halves).", True)
+    diffusion_steps: int = _opt(20, "T: DDPM sampling steps of the policy.", DIFFUSION, POSITIVE, structural=True)
+    qne_candidates: int = _opt(500, "K: candidate actions of Q-weighted noise estimation (docs/algorithm.md §5).",
+                               DIFFUSION, POSITIVE)
+    actor_target: str = _opt("qne", "Noise target of the actor loss: qne (the paper), qsm or idem.", DIFFUSION,
+                             choices=("qne", "qsm", "idem"), structural=True)
+    logprob_samples: int = _opt(50, "N: noise samples per grid step of the log-probability estimate "
+                                    "(docs/algorithm.md §6).", DIFFUSION, POSITIVE)
+    logprob_steps: int = _opt(20, "Grid steps of the log-probability estimate (the paper uses 20; "
+                                  "docs/algorithm.md §6).", DIFFUSION, POSITIVE)
+    logprob_rule: str = _opt("paper", "Quadrature of Eq. 7: 'paper' (each interval at one end, the seed's rule) or "
+                                      "'midpoint' (midpoints of an even log-SNR grid; far less biased).", DIFFUSION,
+                             choices=("paper", "midpoint"))
+    actor_hidden: tuple = _opt((256, 256), "Hidden sizes of the noise-prediction MLP.", DIFFUSION, HIDDEN_SIZES,
+                               structural=True)
+    time_hidden: tuple = _opt((128, 128), "Hidden sizes of the time-embedding MLP.", DIFFUSION, HIDDEN_SIZES,
+                              structural=True)
+    fourier_features: int = _opt(64, "Outputs of the learnable Fourier time features (cos and sin halves).",
+                                 DIFFUSION, integer(1, even="cos and sin halves"), structural=True)
     # --- critics --------------------------------------------------------------------------------
-    critics: int = _f(2, "Number of critics in the ensemble (2 = clipped double Q).", True)
-    critic_hidden: tuple = _f((256, 256), "Hidden sizes of each critic MLP.", True)
-    critic_subset: int = _f(2, "The critic target and QNE weights use the min over a random subset of this many "
-                               "critics (REDQ rule; with 2 critics it is the paper's min of two).")
+    critics: int = _opt(2, "Number of critics in the ensemble (2 = clipped double Q).", CRITICS, POSITIVE,
+                        structural=True)
+    critic_hidden: tuple = _opt((256, 256), "Hidden sizes of each critic MLP.", CRITICS, HIDDEN_SIZES,
+                                structural=True)
+    critic_subset: int = _opt(2, "The critic target and QNE weights use the min over a random subset of this many "
+                                 "critics (REDQ rule; with 2 critics it is the paper's min of two).", CRITICS,
+                              POSITIVE)  # at most --critics: RELATIONS
     # --- RND ------------------------------------------------------------------------------------
-    rnd: bool = _f(False, "Add a Random Network Distillation intrinsic reward (Burda et al. 2018).", True)
-    rnd_coef: float = _f(0.1, "Coefficient of the normalised RND bonus added to the reward.")
-    rnd_embed: int = _f(128, "Output size of the RND target and predictor networks.", True)
-    rnd_hidden: tuple = _f((256, 256), "Hidden sizes of the RND networks.", True)
-    rnd_lr: float = _f(3e-4, "Adam learning rate of the RND predictor.")
-    rnd_norm: str = _f("std", "Bonus normalisation: 'std' (divide by its running std, Burda et al.) or 'none'.",
-                       choices=("std", "none"))
+    rnd: bool = _opt(False, "Add a Random Network Distillation intrinsic reward (Burda et al. 2018).", RND,
+                     structural=True)
+    rnd_coef: float = _opt(0.1, "Coefficient of the normalised RND bonus added to the reward.", RND,
+                           EXPLORATION_COEF)
+    rnd_embed: int = _opt(128, "Output size of the RND target and predictor networks.", RND, POSITIVE,
+                          structural=True)
+    rnd_hidden: tuple = _opt((256, 256), "Hidden sizes of the RND networks.", RND, HIDDEN_SIZES, structural=True)
+    rnd_lr: float = _opt(3e-4, "Adam learning rate of the RND predictor.", RND, LEARNING_RATE)
+    rnd_norm: str = _opt("std", "Bonus normalisation: 'std' (divide by its running std, Burda et al.) or 'none'.",
+                         RND, choices=("std", "none"))
     # --- UCB ------------------------------------------------------------------------------------
-    ucb_coef: float = _f(0.0, "lambda: act by argmax mean + lambda*std over the critic ensemble (0 = off).")
-    ucb_candidates: int = _f(10, "Policy samples scored by the UCB rule when --ucb-coef > 0.")
+    ucb_coef: float = _opt(0.0, "lambda: act by argmax mean + lambda*std over the critic ensemble (0 = off).", UCB,
+                           EXPLORATION_COEF)
+    ucb_candidates: int = _opt(10, "Policy samples scored by the UCB rule when --ucb-coef > 0.", UCB, POSITIVE)
     # --- arithmetic ------------------------------------------------------------------------------
-    matmul_precision: str = _f(
+    matmul_precision: str = _opt(
         "float32", "Matrix products of every network: 'float32' (the paper's arithmetic, also on GPUs, where JAX "
                    "would otherwise use TF32), 'tensorfloat32' (TF32 on GPUs that have it; a CPU computes float32) or "
-                   "'bfloat16' (operands rounded to bfloat16, float32 accumulation; faster on CPUs with AMX/AVX512-BF16 "
-                   "and on GPUs, but QNE's softmax(Q/alpha) amplifies the rounding, see benchmarks/RESULTS.md).",
-        choices=MATMUL_PRECISIONS)
+                   "'bfloat16' (operands rounded to bfloat16, float32 accumulation; faster on CPUs with "
+                   "AMX/AVX512-BF16 and on GPUs, but QNE's softmax(Q/alpha) amplifies the rounding, see "
+                   "benchmarks/RESULTS.md).", RUN, choices=MATMUL_PRECISIONS)
     # --- evaluation, logging, checkpoints -------------------------------------------------------
-    eval_every: int = _f(10_000, "Evaluate every this many environment steps (and at the end).")
-    eval_episodes: int = _f(10, "Episodes per evaluation.")
-    eval_candidates: int = _f(10, "Evaluation samples this many actions and takes the best by min target Q (1 = plain sample).")
-    log_every: int = _f(1_000, "Write training metrics every this many steps.")
-    checkpoint_every: int = _f(10_000, "Write a checkpoint every this many steps (and at the end).")
-    keep_checkpoints: int = _f(2, "Number of most recent checkpoints kept.")
-    preset: str = _f("paper", "Preset the other values start from: 'paper' (the paper exactly), 'lite' (the paper's "
-                              "algorithm and networks with cheaper estimators, for MuJoCo on a CPU) or 'fast' (tiny, "
-                              "for toy tasks and tests).", choices=("paper", "lite", "fast"))
+    eval_every: int = _opt(10_000, "Evaluate every this many environment steps (and at the end).", EVALUATION,
+                           POSITIVE, resume=True)
+    eval_episodes: int = _opt(10, "Episodes per evaluation.", EVALUATION,
+                              integer(0, fix="Pass 0 to disable evaluation."), resume=True)
+    eval_candidates: int = _opt(10, "Evaluation samples this many actions and takes the best by min target Q "
+                                    "(1 = plain sample).", EVALUATION, POSITIVE, resume=True)
+    log_every: int = _opt(1_000, "Write training metrics every this many steps.", EVALUATION, POSITIVE, resume=True)
+    checkpoint_every: int = _opt(10_000, "Write a checkpoint every this many steps (and at the end).", EVALUATION,
+                                 POSITIVE, resume=True)
+    keep_checkpoints: int = _opt(2, "Number of most recent checkpoints kept.", EVALUATION, POSITIVE, resume=True)
+    preset: str = _opt("paper", "Preset the other values start from: 'paper' (the paper exactly), 'lite' (the "
+                                "paper's algorithm and networks with cheaper estimators, for MuJoCo on a CPU) or "
+                                "'fast' (tiny, for toy tasks and tests).", RUN, choices=tuple(PRESETS))
     # --- videos and Weights & Biases (never change what is trained or measured) ---------------------
-    video_every: int = _f(0, "Record the first episode of every this many evaluations (and of the last one) to "
-                             "RUN_DIR/videos/step_XXXXXXXXX.mp4 (0 = off; needs off-screen OpenGL: EGL or OSMesa).")
-    wandb: bool = _f(False, "Mirror the configuration, every metric and the videos to Weights & Biases "
-                            "(pip install 'maxentdp[wandb]'; WANDB_MODE=offline keeps it on this machine).")
-    wandb_project: str = _f("maxentdp", "W&B project of --wandb.")
-    wandb_group: Optional[str] = _f(None, "W&B group of --wandb (a sweep passes its experiment's name; a --seeds "
-                                          "run its run directory's name).")
+    video_every: int = _opt(0, "Record the first episode of every this many evaluations (and of the last one) to "
+                               "RUN_DIR/videos/step_XXXXXXXXX.mp4 (0 = off; needs off-screen OpenGL: EGL or OSMesa).",
+                            TRACKING, integer(0, fix="Pass 0 to record no videos."), resume=True)
+    wandb: bool = _opt(False, "Mirror the configuration, every metric and the videos to Weights & Biases "
+                              "(pip install 'maxentdp[wandb]'; WANDB_MODE=offline keeps it on this machine).",
+                       TRACKING, resume=True)
+    wandb_project: str = _opt("maxentdp", "W&B project of --wandb.", TRACKING,
+                              Bounds("name", fix="For example --wandb-project maxentdp."), resume=True)
+    wandb_group: Optional[str] = _opt(None, "W&B group of --wandb (a sweep passes its experiment's name; a --seeds "
+                                            "run its run directory's name).", TRACKING, resume=True)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -168,35 +359,76 @@ class Config:
         return cls(**kw)
 
 
-# Changes from the paper configuration, measured on InvertedPendulum-v5 (benchmarks/RESULTS.md).
-PRESETS = {
-    "paper": {},
-    # The paper's algorithm, networks, batch and update ratio with the cheaper estimators that the
-    # fidelity table of benchmarks/RESULTS.md ("lite") says lose least for their cost (measured on a
-    # trained Hopper-v5 policy; the update is ~12x cheaper than paper's on HalfCheetah-v5); for 1e5-step
-    # MuJoCo runs on a CPU. Warm-up 5k steps (of a 1e5 budget) and evaluation/checkpoints every 5k.
-    "lite": dict(
-        start_steps=5_000,
-        qne_candidates=32,
-        logprob_samples=2,
-        logprob_steps=10,
-        logprob_rule="midpoint",
-        eval_every=5_000,
-        checkpoint_every=5_000,
-    ),
-    "fast": dict(
-        updates_per_step=2,
-        start_steps=1_000,
-        batch_size=128,
-        qne_candidates=32,
-        logprob_samples=4,
-        logprob_steps=10,
-        eval_every=2_000,
-        eval_episodes=5,
-        checkpoint_every=2_000,
-        log_every=500,
-    ),
-}
+@dataclass(frozen=True)
+class Relation:
+    """A rule between options, checked after every option's own :class:`Bounds`: when ``broken(cfg)``,
+    ``--name`` is refused with ``why`` (formatted with the configuration's values) and ``fix``; ``doc``
+    says the rule in the README's options table."""
+
+    name: str
+    doc: str
+    broken: Callable[[Config], bool]
+    why: str
+    fix: str
+
+
+RELATIONS = (
+    Relation("video_every", "0 when --eval-episodes is 0", lambda c: c.video_every > 0 and c.eval_episodes == 0,
+             "videos record evaluation episodes, and --eval-episodes=0 turns evaluation off",
+             "Evaluate at least one episode, or leave --video-every out."),
+    Relation("start_steps", "< --steps", lambda c: c.start_steps >= c.steps,
+             "the random warm-up is not shorter than the run (--steps={steps}), so nothing would be learned",
+             "Lower --start-steps or raise --steps."),
+    Relation("start_steps", "0 or ≥ --batch-size", lambda c: 0 < c.start_steps < c.batch_size,
+             "it is smaller than --batch-size={batch_size}", "Warm up with at least one batch."),
+    Relation("buffer_size", "integer ≥ --batch-size",
+             lambda c: c.buffer_size is not None and (not isinstance(c.buffer_size, int)
+                                                      or c.buffer_size < c.batch_size),
+             "it must be an integer of at least --batch-size", "Pass a larger capacity."),
+    Relation("critic_subset", "≤ --critics", lambda c: c.critic_subset > c.critics,
+             "it exceeds the ensemble size --critics={critics}", "Pass at most the number of critics."),
+)
+
+
+@dataclass(frozen=True)
+class Option:
+    """What one field of :class:`Config` declares (read from its metadata by :func:`options`)."""
+
+    name: str
+    default: object
+    help: str
+    group: str
+    bounds: Optional[Bounds]
+    declared_choices: Choices
+    structural: bool
+    resume_safe: bool
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+    @property
+    def choices(self) -> tuple:
+        c = self.declared_choices
+        return tuple(c() if callable(c) else c) if c else ()
+
+    @property
+    def optional(self) -> bool:
+        """Unset (None) is a valid value: the option's default is None."""
+        return self.default is None
+
+    def accepts(self) -> str:
+        """The accepted values in a few words, rules between options included (the README's options table)."""
+        parts = [", ".join(self.choices)] if self.choices else [self.bounds.describe()] if self.bounds else []
+        parts += [r.doc for r in RELATIONS if r.name == self.name]
+        return "; ".join(parts)
+
+
+def options() -> tuple[Option, ...]:
+    """Every option of :class:`Config`, in field order."""
+    return tuple(Option(f.name, f.default, f.metadata["help"], f.metadata["group"], f.metadata["bounds"],
+                        f.metadata["choices"], f.metadata["structural"], f.metadata["resume"])
+                 for f in dataclasses.fields(Config))
 
 
 def make_config(preset: str = "paper", **overrides) -> Config:
@@ -206,81 +438,30 @@ def make_config(preset: str = "paper", **overrides) -> Config:
 
 
 def structural_fields() -> list[str]:
-    return [f.name for f in dataclasses.fields(Config) if f.metadata.get("structural")]
+    return [o.name for o in options() if o.structural]
 
 
-#: Fields a resumed run may change.
-RESUME_SAFE = ("steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints",
-               "eval_candidates", "video_every", "wandb", "wandb_project", "wandb_group")
+#: Fields a resumed run may change (those declared ``resume=True``).
+RESUME_SAFE = tuple(o.name for o in options() if o.resume_safe)
 
 
 def validate(cfg: Config) -> None:
-    """Reject nonsensical values with one clear message each (before any compilation)."""
+    """Reject nonsensical values with one clear message each (before any compilation): first every option
+    against its own choices or bounds (in field order), then :data:`RELATIONS`."""
 
     def bad(name, why, fix):
         err = ConfigError(f"Invalid --{name.replace('_', '-')}={getattr(cfg, name)!r}: {why}. {fix}")
         err.field = name
         raise err
 
-    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, int) or not 0 <= cfg.seed <= MAX_SEED:
-        bad("seed", f"a seed must be an integer from 0 to {MAX_SEED}", "For example --seed 0.")
-
-    positive_ints = ["steps", "batch_size", "updates_per_step", "diffusion_steps", "qne_candidates", "logprob_samples",
-                     "logprob_steps", "critics", "eval_every", "log_every", "checkpoint_every",
-                     "keep_checkpoints", "eval_candidates", "ucb_candidates", "rnd_embed",
-                     "fourier_features", "actor_lr_decay_steps", "critic_subset"]
-    for n in positive_ints:
-        v = getattr(cfg, n)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            bad(n, "it must be a positive integer", "Pass a whole number of at least 1.")
-    if not isinstance(cfg.eval_episodes, int) or cfg.eval_episodes < 0:
-        bad("eval_episodes", "it must be a non-negative integer", "Pass 0 to disable evaluation.")
-    if isinstance(cfg.video_every, bool) or not isinstance(cfg.video_every, int) or cfg.video_every < 0:
-        bad("video_every", "it must be a non-negative integer", "Pass 0 to record no videos.")
-    if cfg.video_every > 0 and cfg.eval_episodes == 0:
-        bad("video_every", "videos record evaluation episodes, and --eval-episodes=0 turns evaluation off",
-            "Evaluate at least one episode, or leave --video-every out.")
-    if not (isinstance(cfg.wandb_project, str) and cfg.wandb_project.strip()):
-        bad("wandb_project", "it must be a non-empty name", "For example --wandb-project maxentdp.")
-    if not isinstance(cfg.start_steps, int) or cfg.start_steps < 0:
-        bad("start_steps", "it must be a non-negative integer", "Pass 0 to start learning at once.")
-    if cfg.start_steps >= cfg.steps:
-        bad("start_steps", f"the random warm-up is not shorter than the run (--steps={cfg.steps}), so nothing "
-            "would be learned", "Lower --start-steps or raise --steps.")
-    if cfg.start_steps < cfg.batch_size and cfg.start_steps > 0:
-        bad("start_steps", f"it is smaller than --batch-size={cfg.batch_size}", "Warm up with at least one batch.")
-    if cfg.buffer_size is not None and (not isinstance(cfg.buffer_size, int) or cfg.buffer_size < cfg.batch_size):
-        bad("buffer_size", "it must be an integer of at least --batch-size", "Pass a larger capacity.")
-    if cfg.fourier_features % 2:
-        bad("fourier_features", "it must be even (cos and sin halves)", "Pass an even number.")
-    for n in ["gamma"]:
-        v = getattr(cfg, n)
-        if not (0.0 <= v <= 1.0):
-            bad(n, "it must lie in [0, 1]", "The paper uses 0.99.")
-    if not (0.0 < cfg.tau <= 1.0):
-        bad("tau", "it must lie in (0, 1]", "The paper uses 0.005.")
-    for n in ["critic_lr", "actor_lr", "alpha_lr", "rnd_lr"]:
-        v = getattr(cfg, n)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            bad(n, "a learning rate must be a positive finite number", "The paper uses 3e-4.")
-    t = cfg.temperature
-    if t is not None and not (isinstance(t, (int, float)) and math.isfinite(t) and t > 0):
-        bad("temperature", "the temperature must be a positive finite number", "For example 0.05.")
-    te = cfg.target_entropy
-    if te is not None and not (isinstance(te, (int, float)) and math.isfinite(te)):
-        bad("target_entropy", "the target entropy must be a finite number", "Leave it out for -dim(A).")
-    for n in ["rnd_coef", "ucb_coef"]:
-        v = getattr(cfg, n)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-            bad(n, "an exploration coefficient must be a non-negative finite number", "Pass 0 to turn it off.")
-    if cfg.critic_subset > cfg.critics:
-        bad("critic_subset", f"it exceeds the ensemble size --critics={cfg.critics}",
-            "Pass at most the number of critics.")
-    for n in ["actor_hidden", "time_hidden", "critic_hidden", "rnd_hidden"]:
-        v = getattr(cfg, n)
-        if not (isinstance(v, tuple) and len(v) >= 1 and all(isinstance(x, int) and x > 0 for x in v)):
-            bad(n, "hidden sizes must be a non-empty list of positive integers", "For example 256,256.")
-    for f in dataclasses.fields(cfg):
-        ch = f.metadata.get("choices")
-        if ch and getattr(cfg, f.name) not in ch:
-            bad(f.name, f"it must be one of {list(ch)}", "Pick one of those.")
+    for o in options():
+        v = getattr(cfg, o.name)
+        if v is None and o.optional:
+            continue
+        if o.choices and v not in o.choices:
+            bad(o.name, f"it must be one of {list(o.choices)}", "Pick one of those.")
+        if o.bounds is not None and (p := o.bounds.problem(v)) is not None:
+            bad(o.name, *p)
+    for r in RELATIONS:
+        if r.broken(cfg):
+            bad(r.name, r.why.format_map(vars(cfg)), r.fix)
