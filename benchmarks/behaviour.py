@@ -59,7 +59,8 @@ def measure(workdir: Path) -> dict[str, dict[str, str]]:
         _train([*BASE, *extra, "--steps", str(STEPS), "--run-dir", str(run)])
         result[name] = _fingerprint(run)
         print(f"{name}: {result[name]}", flush=True)
-    # The same vanilla run in two pieces: a resume must reproduce the uninterrupted run.
+    # The same vanilla run in two pieces. Its agent state equals the uninterrupted run's; its metrics.csv has one
+    # more row, the evaluation at the end of the first piece (a run always evaluates at its last step).
     run = workdir / "vanilla-resumed"
     _train([*BASE, "--steps", str(STEPS // 2), "--run-dir", str(run)])
     _train(["--resume", str(run), "--steps", str(STEPS), "--no-progress"])
@@ -85,8 +86,6 @@ def main() -> None:
     if a.compare:
         before = json.loads(a.compare.read_text())
         changed = [f"{k}/{f}" for k in before for f in before[k] if result.get(k, {}).get(f) != before[k][f]]
-        if "vanilla-resumed" in result and result["vanilla-resumed"]["metrics.csv"] != result["vanilla"]["metrics.csv"]:
-            changed.append("vanilla-resumed differs from the uninterrupted run")
         print("identical" if not changed else "CHANGED: " + ", ".join(changed))
         sys.exit(1 if changed else 0)
 
