@@ -125,12 +125,71 @@ def test_logprob_monte_carlo_error_shrinks_with_N():
     assert errs[2] < 0.1
 
 
-def test_logprob_shapes_and_uniform_limit():
-    # eps_fn = 0 is the optimum for a standard normal in a_t space at every noise level only in the
-    # limit; here just check shapes/broadcasting over leading batch axes.
-    a = jnp.zeros((3, 4, 2))
-    out = dfn.log_prob(lambda x, l: jnp.zeros_like(x), jax.random.PRNGKey(0), a, 5, 7)
-    assert out.shape == (3, 4)
+def truncated_normal_mean(lo, hi):
+    """E[Z | lo < Z < hi] for Z ~ N(0, 1), accurate in float32 in either tail: reflected so that hi >= |lo|, then
+    (phi(lo) - phi(hi)) / (Phi(hi) - Phi(lo)) directly when lo <= 0 and through Mills' ratio Q/phi (its continued
+    fraction above 5) when the interval lies in the upper tail. (jax.scipy.special.erfcx would do, but JAX 0.10's
+    float32 erfcx returns 0 on [9.19, 9.42].)"""
+    from jax.scipy.special import ndtr
+
+    def mills(x):                                    # Q(x) / phi(x), x >= 0
+        t = jnp.maximum(x, 5.0)
+        cf = t
+        for k in range(40, 0, -1):
+            cf = t + k / cf
+        direct = ndtr(-x) * np.sqrt(2 * np.pi) * jnp.exp(0.5 * jnp.minimum(x, 5.0) ** 2)
+        return jnp.where(x > 5.0, 1.0 / cf, direct)
+
+    flip = lo + hi < 0
+    L, U = jnp.where(flip, -hi, lo), jnp.where(flip, -lo, hi)
+    D = jnp.exp(-0.5 * (U - L) * (U + L))            # phi(U) / phi(L), in (0, 1]
+    Ln = jnp.minimum(L, 0.0)
+    body = jnp.exp(-0.5 * Ln ** 2) / np.sqrt(2 * np.pi) * (1 - D) / (ndtr(U) - ndtr(Ln))
+    tail = (1 - D) / (mills(jnp.maximum(L, 0.0)) - mills(U) * D)
+    m = jnp.where(L > 0, tail, body)
+    return jnp.where(flip, -m, m)
+
+
+def uniform_eps(a_t, logsnr):
+    """The optimal noise prediction E[eps | a_t] for a_0 uniform on [-1, 1]^d. Given a_t, a_0 uniform makes eps a
+    standard normal restricted to the noises that put a_0 = (a_t - sqrt(1-ab) eps) / sqrt(ab) in the box, i.e.
+    truncated to [(a_t - sqrt(ab)) / sqrt(1-ab), (a_t + sqrt(ab)) / sqrt(1-ab)] per coordinate; this is its mean."""
+    ab = jax.nn.sigmoid(logsnr)[..., None]
+    s1 = jnp.sqrt(1 - ab)
+    return truncated_normal_mean((a_t - jnp.sqrt(ab)) / s1, (a_t + jnp.sqrt(ab)) / s1)
+
+
+def test_uniform_noise_prediction_is_the_truncated_normal_mean():
+    # the closed-form predictor of the next test against scipy (float64), at every noise level of the estimator
+    from scipy import stats
+    a_t = np.random.default_rng(0).normal(size=(4000, 1)).astype(np.float32) * 3
+    for lsnr in (-9.56, -3.0, 0.0, 3.0, 6.0, 10.09):
+        ab = float(jax.nn.sigmoid(jnp.float32(lsnr)))
+        lo, hi = (a_t - np.sqrt(ab)) / np.sqrt(1 - ab), (a_t + np.sqrt(ab)) / np.sqrt(1 - ab)
+        ref = stats.truncnorm(lo.astype(np.float64), hi.astype(np.float64)).mean()
+        got = np.asarray(uniform_eps(jnp.asarray(a_t), jnp.float32(lsnr)))
+        np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4, err_msg=f"log-SNR {lsnr}")
+
+
+@pytest.mark.parametrize("d", [1, 3])
+def test_logprob_shapes_and_uniform_limit(d):
+    # With the exact noise prediction of the uniform policy on [-1, 1]^d, Eq. 7 must give its log density,
+    # -d log 2, at every action (the identity of docs/algorithm.md §6 holds pointwise), over leading batch axes.
+    true = -d * np.log(2.0)
+    a = jax.random.uniform(jax.random.PRNGKey(1), (4, 64, d), minval=-0.9, maxval=0.9)
+    mid = dfn.log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 20, "midpoint")
+    assert mid.shape == (4, 64)
+    assert abs(float(mid.mean()) - true) < 0.03 * d
+    paper = dfn.log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 1000, "paper")
+    assert paper.shape == (4, 64)
+    assert abs(float(paper.mean()) - true) < 0.02 * d
+    # each action's own estimate, with more noise samples: only Monte Carlo noise is left around -d log 2
+    each = np.asarray(dfn.log_prob(uniform_eps, jax.random.PRNGKey(2), a[0], 1000, 50, "midpoint"))
+    assert each.shape == (64,)
+    assert np.sqrt(np.mean((each - true) ** 2)) < 0.05 * d, each - true
+    # a predictor of another density gives another number (the zero prediction: a flat density on all of R^d)
+    zero = dfn.log_prob(lambda x, l: jnp.zeros_like(x), jax.random.PRNGKey(0), a, 50, 20, "midpoint")
+    assert float(zero.mean()) - true < -0.3 * d
 
 
 @pytest.mark.parametrize("t", [0.05, 0.3, 0.6, 0.9])
