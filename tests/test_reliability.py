@@ -43,6 +43,7 @@ def final_bytes(rd):
                                        (signal.SIGKILL, ("--rnd", "--auto-alpha", "--critics", "3",
                                                          "--ucb-coef", "0.2"))],
                          ids=["kill", "term", "int", "kill-rnd-autoalpha-ucb"])
+@pytest.mark.slow   # two real training processes and a resume per case (signals need a real process)
 def test_killed_or_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, sig, extra):
     ref = tmp_path / "ref"
     p = start(ref, 400, *extra)
@@ -65,17 +66,17 @@ def test_killed_or_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, sig
     assert sum(1 for l in lines if l.startswith("step,")) == 1
 
 
-def test_corrupted_latest_checkpoint_falls_back_with_a_warning(tmp_path):
+def test_corrupted_latest_checkpoint_falls_back_with_a_warning(tmp_path, capsys):
+    from maxentdp.cli import main
     rd = tmp_path / "run"
-    p = start(rd, 200)
-    assert p.wait(timeout=300) == 0, p.stderr.read()
+    assert main(["train", "--env", "InvertedPendulum-v5", "--steps", "200", "--run-dir", str(rd), *ARGS]) == 0
     latest = ckpt.list_checkpoints(rd / "checkpoints")[-1]
     data = (latest / "agent.msgpack").read_bytes()
     (latest / "agent.msgpack").write_bytes(data[: len(data) // 2])
-    r = subprocess.run([sys.executable, "-m", "maxentdp.cli", "eval", str(rd), "--episodes", "1"],
-                       capture_output=True, text=True, env=os.environ.copy(), timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert "unreadable" in r.stderr and "step 100" in r.stdout
+    capsys.readouterr()
+    with pytest.warns(UserWarning, match="unreadable"):
+        assert main(["eval", str(rd), "--episodes", "1"]) == 0
+    assert "step 100" in capsys.readouterr().out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -83,6 +84,7 @@ def test_corrupted_latest_checkpoint_falls_back_with_a_warning(tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 import errno  # noqa: E402
+import json  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -180,16 +182,37 @@ def test_a_crash_mid_save_leaves_the_previous_checkpoint_usable(tmp_path):
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "run_v1")
 
 
-def test_committed_format_1_checkpoint_still_loads():
-    from maxentdp.train import evaluate_run
+def test_committed_format_1_checkpoint_still_loads(tmp_path):
+    from flax import serialization
+
+    from maxentdp.agent import make_agent
+    from maxentdp.train import evaluate_run, read_run_config
     r = evaluate_run(FIXTURE, episodes=1)
     assert r["step"] == 60 and np.isfinite(r["return_mean"])
-    meta = ckpt.read_meta(ckpt.list_checkpoints(os.path.join(FIXTURE, "checkpoints"))[-1])
+    old = ckpt.list_checkpoints(os.path.join(FIXTURE, "checkpoints"))[-1]
+    meta = ckpt.read_meta(old)
     assert meta["format_version"] == 1 and meta["package_version"]
+    # the current code writes the fixture's run (tests/fixtures/make_fixture.py) in its own format and reads it back
+    rd = tmp_path / "now"
+    c = read_run_config(FIXTURE).resolved()
+    train(c, rd, progress=False, quiet=True)
+    new = ckpt.list_checkpoints(rd / "checkpoints")[-1]
+    now = ckpt.read_meta(new)
+    assert now["format_version"] == ckpt.FORMAT_VERSION and now["step"] == 60
+    assert set(meta) <= set(now) and set(meta["host"]) <= set(now["host"])   # what format 1 holds is still written
+    with np.load(old / "host.npz") as zo, np.load(new / "host.npz", allow_pickle=False) as zn:
+        assert set(zo.files) <= set(zn.files)
+        assert all(zo[k].dtype == zn[k].dtype and zo[k].shape == zn[k].shape for k in zo.files)
+    info = json.loads((rd / "config.json").read_text())
+    target = make_agent(read_run_config(rd).resolved(), info["obs_dim"], info["act_dim"]).init(jax.random.PRNGKey(1))
+    m, state, host = ckpt.load_latest(rd / "checkpoints", target)
+    assert m["step"] == 60 and serialization.to_bytes(state) == (new / "agent.msgpack").read_bytes()
+    assert host["replay/obs"].shape == (60, info["obs_dim"])
+    again = evaluate_run(rd, episodes=1)
+    assert again["step"] == 60 and np.isfinite(again["return_mean"])
 
 
 def test_a_newer_checkpoint_format_is_refused_clearly(tmp_path):
-    import json
     import shutil
     rd = tmp_path / "run"
     shutil.copytree(FIXTURE, rd)
@@ -221,18 +244,17 @@ BROKEN = [("Good-v0", 0, "ready for maxentdp train", "ok"),
 
 
 @pytest.mark.parametrize("env,rc,msg,gym_verdict", BROKEN, ids=[b[0] for b in BROKEN])
-def test_check_env_gives_each_broken_env_its_message(env, rc, msg, gym_verdict):
-    r = subprocess.run([sys.executable, "-m", "maxentdp.cli", "check-env", f"broken_envs:{env}"
-                        if env not in ("CartPole-v1",) else env, "--steps", "60"],
-                       capture_output=True, text=True, env=os.environ.copy(), timeout=120)
-    assert r.returncode == rc, r.stdout + r.stderr
-    assert msg in r.stdout, r.stdout
-    assert "Traceback" not in r.stdout + r.stderr
-    gym_lines = [ln for ln in r.stdout.splitlines() if "] gymnasium check_env:" in ln]
+def test_check_env_gives_each_broken_env_its_message(env, rc, msg, gym_verdict, capsys):
+    from maxentdp.cli import main
+    assert main(["check-env", f"broken_envs:{env}" if env != "CartPole-v1" else env, "--steps", "60"]) == rc
+    out, err = capsys.readouterr()
+    assert msg in out, out
+    assert "Traceback" not in out + err
+    gym_lines = [ln for ln in out.splitlines() if "] gymnasium check_env:" in ln]
     if gym_verdict is None:
         assert not gym_lines
     else:
-        assert len(gym_lines) == 1 and gym_lines[0].startswith(f"[{gym_verdict}]"), r.stdout
+        assert len(gym_lines) == 1 and gym_lines[0].startswith(f"[{gym_verdict}]"), out
     if env == "WrongShape-v0":
         assert "not within the observation space" in gym_lines[0]   # its warning is shown
 

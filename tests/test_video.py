@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from maxentdp import video
+from maxentdp.cli import main
 from maxentdp.errors import ConfigError, RenderError
 from maxentdp.train import evaluate_run, train
 
@@ -47,11 +48,10 @@ def test_train_records_evaluations_without_changing_the_run(runs):
     assert not (runs / "without" / "videos").exists()
 
 
-def test_eval_video_renders_the_scored_episodes(runs, tmp_path):
+def test_eval_video_renders_the_scored_episodes(runs, tmp_path, capsys):
     out = tmp_path / "sub" / "eval.mp4"
-    r = cli("eval", str(runs / "with"), "--episodes", "1", "--video", str(out), "--json")
-    assert r.returncode == 0, r.stderr
-    res = json.loads(r.stdout)
+    assert main(["eval", str(runs / "with"), "--episodes", "1", "--video", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
     assert res["video"] == str(out)
     frames = frames_of(out)
     assert len(frames) == res["length_mean"] + 1            # the reset and every step of the one episode
@@ -71,6 +71,7 @@ def test_recorder_stamps_the_running_return():
 
 
 def test_no_gl_back_end_is_one_paragraph_and_touches_nothing(tmp_path, runs, monkeypatch):
+    # a real process: the GL back end is chosen once per process, from MUJOCO_GL
     out = tmp_path / "never.mp4"
     r = cli("eval", str(runs / "with"), "--video", str(out), env={"MUJOCO_GL": "nonsense"})
     assert r.returncode == 2, r.stderr
@@ -86,11 +87,12 @@ def test_no_gl_back_end_is_one_paragraph_and_touches_nothing(tmp_path, runs, mon
     assert not (tmp_path / "run").exists()
 
 
-def test_bad_video_options(tmp_path, runs):
+def test_bad_video_options(tmp_path, runs, capsys):
     with pytest.raises(ConfigError, match="--video-every=1: videos record evaluation episodes"):
         train(cfg(video_every=1, eval_episodes=0), tmp_path / "r", progress=False, quiet=True)
-    r = cli("eval", str(runs / "with"), "--video", str(tmp_path / "x.gif"))
-    assert r.returncode == 2 and "ending in .mp4" in r.stderr
+    assert main(["eval", str(runs / "with"), "--video", str(tmp_path / "x.gif")]) == 2
+    err = capsys.readouterr().err
+    assert "ending in .mp4" in err and "Traceback" not in err and not (tmp_path / "x.gif").exists()
 
 
 def test_due():
