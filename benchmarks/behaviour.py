@@ -28,8 +28,21 @@ CONFIGS = {
     "extensions": ["--auto-alpha", "--rnd", "--critics", "5", "--ucb-coef", "0.1"],
     "sac": ["--algo", "sac"],
 }
-BASE = ["--preset", "fast", "--env", "InvertedPendulum-v5", "--seed", "0", "--no-progress",
-        "--eval-every", "1000", "--checkpoint-every", "1000", "--log-every", "500"]
+BASE = [
+    "--preset",
+    "fast",
+    "--env",
+    "InvertedPendulum-v5",
+    "--seed",
+    "0",
+    "--no-progress",
+    "--eval-every",
+    "1000",
+    "--checkpoint-every",
+    "1000",
+    "--log-every",
+    "500",
+]
 
 
 def _sha(path: Path) -> str:

@@ -21,8 +21,25 @@ from pathlib import Path
 def run_one(env, steps, seed, name, extra, out: Path):
     rd = out / f"{name}-s{seed}"
     t = time.time()
-    cmd = [sys.executable, "-m", "maxentdp.cli", "train", "--env", env, "--preset", "fast", "--steps", str(steps),
-           "--seed", str(seed), "--run-dir", str(rd), "--no-progress", "--overwrite", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "maxentdp.cli",
+        "train",
+        "--env",
+        env,
+        "--preset",
+        "fast",
+        "--steps",
+        str(steps),
+        "--seed",
+        str(seed),
+        "--run-dir",
+        str(rd),
+        "--no-progress",
+        "--overwrite",
+        *extra,
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.time() - t
     if r.returncode != 0:
@@ -41,7 +58,9 @@ def main():
     p.add_argument("--parallel", type=int, default=1)
     p.add_argument("--out", default="runs/fast_preset")
     a = p.parse_args()
-    settings = [(s.split("=", 1)[0], [x for x in s.split("=", 1)[1].split(",") if x]) for s in a.setting] or [("base", [])]
+    settings = [(s.split("=", 1)[0], [x for x in s.split("=", 1)[1].split(",") if x]) for s in a.setting] or [
+        ("base", [])
+    ]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(a.env, a.steps, int(s), n, e, out) for n, e in settings for s in a.seeds.split(",")]

@@ -49,17 +49,29 @@ from maxentdp import checkpoint as ckpt
 from maxentdp import diffusion as dfn
 from maxentdp import envs
 from maxentdp import networks as nets
-from maxentdp.learner import Learner
 from maxentdp.config import make_config
+from maxentdp.learner import Learner
 from maxentdp.trainer import read_run_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from update_step import random_batch  # noqa: E402
 
-LOGPROB_GRID = [("paper", 50, 20), ("paper", 8, 10), ("paper", 4, 10),
-                ("midpoint", 50, 20), ("midpoint", 16, 20), ("midpoint", 8, 20), ("midpoint", 4, 20),
-                ("midpoint", 16, 10), ("midpoint", 8, 10), ("midpoint", 4, 10), ("midpoint", 2, 10),
-                ("midpoint", 8, 5), ("midpoint", 4, 5), ("midpoint", 1, 10)]
+LOGPROB_GRID = [
+    ("paper", 50, 20),
+    ("paper", 8, 10),
+    ("paper", 4, 10),
+    ("midpoint", 50, 20),
+    ("midpoint", 16, 20),
+    ("midpoint", 8, 20),
+    ("midpoint", 4, 20),
+    ("midpoint", 16, 10),
+    ("midpoint", 8, 10),
+    ("midpoint", 4, 10),
+    ("midpoint", 2, 10),
+    ("midpoint", 8, 5),
+    ("midpoint", 4, 5),
+    ("midpoint", 1, 10),
+]
 QNE_KS = [16, 32, 64, 128, 500]
 
 
@@ -122,43 +134,59 @@ class Fidelity:
         ref = np.asarray(ref_fn(self.state.actor, self.obs, self.act, jax.random.fold_in(k, 0)), np.float64)
         ref_b = np.asarray(ref_fn(self.state.actor, self.obs, self.act, jax.random.fold_in(k, 1)), np.float64)
         half = self.logp(ref_N, ref_T // 2, "midpoint", jax.random.fold_in(k, 2))
-        conv = {"ref_rule": "midpoint", "ref_N": ref_N, "ref_T": ref_T,
-                "ref_mean": float(ref.mean()), "ref_std_over_states": float(ref.std()),
-                "ref_vs_independent_draw_rms": float(np.sqrt(np.mean((ref - ref_b) ** 2))),
-                "ref_vs_half_T_mean": float(np.mean(half - ref)),
-                "ref_vs_half_T_rms": float(np.sqrt(np.mean((half - ref) ** 2)))}
+        conv = {
+            "ref_rule": "midpoint",
+            "ref_N": ref_N,
+            "ref_T": ref_T,
+            "ref_mean": float(ref.mean()),
+            "ref_std_over_states": float(ref.std()),
+            "ref_vs_independent_draw_rms": float(np.sqrt(np.mean((ref - ref_b) ** 2))),
+            "ref_vs_half_T_mean": float(np.mean(half - ref)),
+            "ref_vs_half_T_rms": float(np.sqrt(np.mean((half - ref) ** 2))),
+        }
         ref = 0.5 * (ref + ref_b)
         rows = []
         for rule, N, T in LOGPROB_GRID:
             f = self._logp_fn(N, T, rule)
-            est = np.stack([np.asarray(f(self.state.actor, self.obs, self.act, jax.random.fold_in(k, 100 + r)),
-                                       np.float64) for r in range(reps)])       # (reps, S)
+            est = np.stack(
+                [
+                    np.asarray(f(self.state.actor, self.obs, self.act, jax.random.fold_in(k, 100 + r)), np.float64)
+                    for r in range(reps)
+                ]
+            )  # (reps, S)
             err = est - ref[None]
             # the state-dependent part of the bias: rms over states of the mean error, less the noise of
             # that mean over ``reps`` draws (it does not average out over a batch the way the noise does)
             m2 = np.mean(err.mean(axis=0) ** 2) - np.mean(est.var(axis=0, ddof=1)) / reps
-            rows.append({"rule": rule, "N": N, "T": T, "bias": float(err.mean()),
-                         "state_bias_rms": float(np.sqrt(max(m2, 0.0))),
-                         "std": float(np.sqrt(np.mean(est.var(axis=0, ddof=1)))),
-                         "rmse": float(np.sqrt(np.mean(err ** 2)))})
+            rows.append(
+                {
+                    "rule": rule,
+                    "N": N,
+                    "T": T,
+                    "bias": float(err.mean()),
+                    "state_bias_rms": float(np.sqrt(max(m2, 0.0))),
+                    "std": float(np.sqrt(np.mean(est.var(axis=0, ddof=1)))),
+                    "rmse": float(np.sqrt(np.mean(err**2))),
+                }
+            )
         return {"convergence": conv, "rows": rows}
 
     # --- QNE -----------------------------------------------------------------------------------
     def _qne_fn(self, K: int):
         agent = self.agent
 
-        def one(tparams, obs, a_t, ab, key):                                     # a single state
+        def one(tparams, obs, a_t, ab, key):  # a single state
             kc, ks = jax.random.split(key)
-            eps_k, a0 = dfn.qne_candidates(kc, a_t[None], ab[None], K)          # (1, K, d)
+            eps_k, a0 = dfn.qne_candidates(kc, a_t[None], ab[None], K)  # (1, K, d)
             h = nets.critic_obs_features(tparams, obs[None])[:, :, None, :]
-            q = agent.q_reduce(nets.critic_head(tparams, h, a0, agent.loop_critics), ks)   # (1, K)
+            q = agent.q_reduce(nets.critic_head(tparams, h, a0, agent.loop_critics), ks)  # (1, K)
             eps, w = dfn.qne_target(q, eps_k, self.alpha)
             return eps[0], w[0]
 
         def f(tparams, obs, a_t, ab, keys):
             with nets.matmul_precision("float32"):
                 eps, w = jax.lax.map(lambda x: one(tparams, *x), (obs, a_t, ab, keys))
-            return eps, 1.0 / jnp.sum(w ** 2, axis=-1), w.max(axis=-1)
+            return eps, 1.0 / jnp.sum(w**2, axis=-1), w.max(axis=-1)
 
         return jax.jit(f)
 
@@ -181,12 +209,19 @@ class Fidelity:
         ref_b, _, _ = run(ref_K, 2)
         norm = np.linalg.norm(ref, axis=-1)
         rb = rel(ref_b)
-        out = {"ref_K": ref_K, "alpha": self.alpha, "triples": int(n),
-               "ref_vs_independent_rel_rms": float(np.sqrt(np.sum((ref_b - ref) ** 2) / np.sum(ref ** 2))),
-               "ref_vs_independent_median": float(np.median(rb)), "ref_vs_independent_mean": float(rb.mean()),
-               "ref_ess_mean": float(ess_ref.mean()), "ref_w_max_mean": float(wmax_ref.mean()), "rows": []}
+        out = {
+            "ref_K": ref_K,
+            "alpha": self.alpha,
+            "triples": int(n),
+            "ref_vs_independent_rel_rms": float(np.sqrt(np.sum((ref_b - ref) ** 2) / np.sum(ref**2))),
+            "ref_vs_independent_median": float(np.median(rb)),
+            "ref_vs_independent_mean": float(rb.mean()),
+            "ref_ess_mean": float(ess_ref.mean()),
+            "ref_w_max_mean": float(wmax_ref.mean()),
+            "rows": [],
+        }
         ref = 0.5 * (ref + ref_b)  # the rows are measured against the mean of the two reference draws
-        norm, den = np.linalg.norm(ref, axis=-1), np.sum(ref ** 2)
+        norm, den = np.linalg.norm(ref, axis=-1), np.sum(ref**2)
         for K in QNE_KS:
             # ``reps`` independent draws per triple: their mean estimates E[eps*_K], whose distance from the
             # reference is the estimator's bias (self-normalised weights shrink eps* toward the proposal's 0)
@@ -196,13 +231,21 @@ class Fidelity:
             m, var = e.mean(0), e.var(0, ddof=1).sum(-1)
             bias2 = np.sum((m - ref) ** 2) - var.sum() / reps
             r = rel(eps)
-            out["rows"].append({"K": K, "rel_err_median": float(np.median(r)), "rel_err_mean": float(r.mean()),
-                                "rel_rms": float(np.sqrt(np.sum((eps - ref) ** 2) / den)),
-                                "rel_bias": float(np.sqrt(max(bias2, 0.0) / den)),
-                                "rel_noise": float(np.sqrt(var.sum() / den)),
-                                "projection": float(np.sum(m * ref) / den),
-                                "ess_mean": float(ess.mean()), "ess_frac": float(ess.mean() / K),
-                                "w_max_mean": float(wmax.mean()), "w_max_p90": float(np.quantile(wmax, 0.9))})
+            out["rows"].append(
+                {
+                    "K": K,
+                    "rel_err_median": float(np.median(r)),
+                    "rel_err_mean": float(r.mean()),
+                    "rel_rms": float(np.sqrt(np.sum((eps - ref) ** 2) / den)),
+                    "rel_bias": float(np.sqrt(max(bias2, 0.0) / den)),
+                    "rel_noise": float(np.sqrt(var.sum() / den)),
+                    "projection": float(np.sum(m * ref) / den),
+                    "ess_mean": float(ess.mean()),
+                    "ess_frac": float(ess.mean() / K),
+                    "w_max_mean": float(wmax.mean()),
+                    "w_max_p90": float(np.quantile(wmax, 0.9)),
+                }
+            )
         return out
 
     # --- cost ----------------------------------------------------------------------------------
@@ -231,8 +274,12 @@ class Fidelity:
                     B = o.shape[0]
                     bc = max(d for d in range(1, min(B, chunk) + 1) if B % d == 0)
                     hs = jnp.moveaxis(h.reshape(h.shape[0], B // bc, bc, 1, h.shape[-1]), 1, 0)
-                    q = jax.lax.map(lambda x: agent.q_reduce(nets.critic_head(tp, x[0], x[1], True), k_),
-                                    (hs, a0.reshape(B // bc, bc, K, -1))).reshape(B, K)
+                    q = jax.lax.map(
+                        lambda x: agent.q_reduce(  # noqa: B023  (traced at once)
+                            nets.critic_head(tp, x[0], x[1], True), k_
+                        ),
+                        (hs, a0.reshape(B // bc, bc, K, -1)),
+                    ).reshape(B, K)
                     return dfn.qne_target(q, eps_k, 0.1)[0]
 
             ms = _timed(jax.jit(f), self.state.critic_target, obs, a_t, ab, key)
@@ -257,38 +304,70 @@ def main() -> None:
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     fd = Fidelity(a.run_dir, a.states, a.recent, a.seed)
-    print(f"run {a.run_dir} | {fd.cfg.env} | checkpoint step {fd.step} | alpha {fd.alpha:.4g} | "
-          f"{a.states} states from the newest {a.recent} transitions", flush=True)
+    print(
+        f"run {a.run_dir} | {fd.cfg.env} | checkpoint step {fd.step} | alpha {fd.alpha:.4g} | "
+        f"{a.states} states from the newest {a.recent} transitions",
+        flush=True,
+    )
     lp = fd.logprob_table(a.ref_N, a.ref_T, a.reps)
     c = lp["convergence"]
-    print(f"\nlog pi reference: midpoint N={c['ref_N']} T={c['ref_T']}: mean {c['ref_mean']:.3f} nats "
-          f"(std over states {c['ref_std_over_states']:.3f}); independent draw rms {c['ref_vs_independent_draw_rms']:.4f}; "
-          f"T/2 minus T: mean {c['ref_vs_half_T_mean']:+.4f}, rms {c['ref_vs_half_T_rms']:.4f}")
+    print(
+        f"\nlog pi reference: midpoint N={c['ref_N']} T={c['ref_T']}: mean {c['ref_mean']:.3f} nats "
+        f"(std over states {c['ref_std_over_states']:.3f}); "
+        f"independent draw rms {c['ref_vs_independent_draw_rms']:.4f}; "
+        f"T/2 minus T: mean {c['ref_vs_half_T_mean']:+.4f}, rms {c['ref_vs_half_T_rms']:.4f}"
+    )
     print(f"{'rule':9s} {'N':>4s} {'T':>4s} {'bias':>8s} {'st.bias':>7s} {'std':>7s} {'rmse':>7s}")
     for r in lp["rows"]:
-        print(f"{r['rule']:9s} {r['N']:4d} {r['T']:4d} {r['bias']:+8.3f} {r['state_bias_rms']:7.3f} {r['std']:7.3f} "
-              f"{r['rmse']:7.3f}", flush=True)
+        print(
+            f"{r['rule']:9s} {r['N']:4d} {r['T']:4d} {r['bias']:+8.3f} {r['state_bias_rms']:7.3f} {r['std']:7.3f} "
+            f"{r['rmse']:7.3f}",
+            flush=True,
+        )
     q = fd.qne_table(a.ref_K, a.qne_draws, a.qne_reps)
-    print(f"\nQNE reference: K={q['ref_K']} at alpha {q['alpha']:.4g} over {q['triples']} (s, a, t): second draw "
-          f"rel. err median {q['ref_vs_independent_median']:.4f} mean {q['ref_vs_independent_mean']:.4f} "
-          f"rms {q['ref_vs_independent_rel_rms']:.4f}; "
-          f"ESS {q['ref_ess_mean']:.1f}, w_max {q['ref_w_max_mean']:.3f}")
-    print(f"{'K':>5s} {'relerr_med':>10s} {'relerr_mean':>11s} {'rel_rms':>7s} {'bias':>6s} {'noise':>6s} {'proj':>6s} {'ESS':>7s} {'ESS/K':>6s} {'w_max':>6s} {'w_max_p90':>9s}")
+    print(
+        f"\nQNE reference: K={q['ref_K']} at alpha {q['alpha']:.4g} over {q['triples']} (s, a, t): second draw "
+        f"rel. err median {q['ref_vs_independent_median']:.4f} mean {q['ref_vs_independent_mean']:.4f} "
+        f"rms {q['ref_vs_independent_rel_rms']:.4f}; "
+        f"ESS {q['ref_ess_mean']:.1f}, w_max {q['ref_w_max_mean']:.3f}"
+    )
+    print(
+        f"{'K':>5s} {'relerr_med':>10s} {'relerr_mean':>11s} {'rel_rms':>7s} {'bias':>6s} {'noise':>6s} {'proj':>6s} "
+        f"{'ESS':>7s} {'ESS/K':>6s} {'w_max':>6s} {'w_max_p90':>9s}"
+    )
     for r in q["rows"]:
-        print(f"{r['K']:5d} {r['rel_err_median']:10.4f} {r['rel_err_mean']:11.4f} {r['rel_rms']:7.4f} {r['rel_bias']:6.3f} "
-              f"{r['rel_noise']:6.3f} {r['projection']:6.3f} {r['ess_mean']:7.2f} "
-              f"{r['ess_frac']:6.3f} {r['w_max_mean']:6.3f} {r['w_max_p90']:9.3f}", flush=True)
+        print(
+            f"{r['K']:5d} {r['rel_err_median']:10.4f} {r['rel_err_mean']:11.4f} {r['rel_rms']:7.4f} "
+            f"{r['rel_bias']:6.3f} "
+            f"{r['rel_noise']:6.3f} {r['projection']:6.3f} {r['ess_mean']:7.2f} "
+            f"{r['ess_frac']:6.3f} {r['w_max_mean']:6.3f} {r['w_max_p90']:9.3f}",
+            flush=True,
+        )
     cost = None if a.no_cost else fd.cost_table(a.batch)
     if cost is not None:
         _print_cost(cost)
     if a.json:
-        print(json.dumps({"run_dir": str(a.run_dir), "env": fd.cfg.env, "step": fd.step, "alpha": fd.alpha,
-                          "states": a.states, "logprob": lp, "qne": q, "cost": cost}))
+        print(
+            json.dumps(
+                {
+                    "run_dir": str(a.run_dir),
+                    "env": fd.cfg.env,
+                    "step": fd.step,
+                    "alpha": fd.alpha,
+                    "states": a.states,
+                    "logprob": lp,
+                    "qne": q,
+                    "cost": cost,
+                }
+            )
+        )
 
 
 def _print_cost(cost: dict) -> None:
-    print(f"\ncost at batch {cost['batch']}: paper update {cost['paper_update_ms']:.1f} ms, sampler (T=20) "
-          f"{cost['sampler_ms']:.1f} ms")
+    print(
+        f"\ncost at batch {cost['batch']}: paper update {cost['paper_update_ms']:.1f} ms, sampler (T=20) "
+        f"{cost['sampler_ms']:.1f} ms"
+    )
     for r in cost["logprob"]:
         print(f"  log pi {r['rule']:9s} N={r['N']:3d} T={r['T']:3d}: {r['ms']:7.2f} ms ({100 * r['share']:5.1f} %)")
     for r in cost["qne"]:

@@ -25,12 +25,11 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from update_step import random_batch  # noqa: E402
-
 from maxentdp import envs  # noqa: E402
-from maxentdp.learner import Learner  # noqa: E402
 from maxentdp.config import make_config  # noqa: E402
+from maxentdp.learner import Learner  # noqa: E402
 from maxentdp.trainer import train  # noqa: E402
+from update_step import random_batch  # noqa: E402
 
 
 def time_updates(agent, S: int, batch_size: int, od: int, ad: int, updates: int) -> tuple[float, float]:
@@ -42,8 +41,13 @@ def time_updates(agent, S: int, batch_size: int, od: int, ad: int, updates: int)
         batches = [random_batch(rng, batch_size, od, ad) for _ in range(2)]
     else:
         state, fn = jax.tree_util.tree_map(lambda *x: jax.numpy.stack(x), *states), agent.update_many
-        batches = [{k: np.stack([random_batch(rng, batch_size, od, ad)[k] for _ in range(S)]) for k in
-                    ("obs", "action", "reward", "next_obs", "terminated")} for _ in range(2)]
+        batches = [
+            {
+                k: np.stack([random_batch(rng, batch_size, od, ad)[k] for _ in range(S)])
+                for k in ("obs", "action", "reward", "next_obs", "terminated")
+            }
+            for _ in range(2)
+        ]
     t = time.perf_counter()
     state, m = fn(state, batches[0])
     jax.block_until_ready(m)
@@ -81,20 +85,47 @@ def main() -> None:
     agent = Learner(cfg, od, ad)
     c1, u1 = time_updates(agent, 1, cfg.batch_size, od, ad, a.updates)
     cS, uS = time_updates(agent, a.seeds, cfg.batch_size, od, ad, a.updates)
-    r = {"env": a.env, "preset": a.preset, "seeds": a.seeds, "device": str(jax.devices()[0].device_kind),
-         "platform": jax.devices()[0].platform, "jax_version": jax.__version__,
-         "update_ms_1": round(u1, 2), f"update_ms_{a.seeds}": round(uS, 2), "update_ratio": round(uS / u1, 3),
-         "compile_s_1": round(c1, 2), f"compile_s_{a.seeds}": round(cS, 2)}
-    print(f"{a.env} {a.preset} on {r['platform']}: update 1 seed {u1:.1f} ms, {a.seeds} seeds {uS:.1f} ms "
-          f"-> ratio {uS / u1:.2f} (compile {c1:.1f} s / {cS:.1f} s)", flush=True)
+    r = {
+        "env": a.env,
+        "preset": a.preset,
+        "seeds": a.seeds,
+        "device": str(jax.devices()[0].device_kind),
+        "platform": jax.devices()[0].platform,
+        "jax_version": jax.__version__,
+        "update_ms_1": round(u1, 2),
+        f"update_ms_{a.seeds}": round(uS, 2),
+        "update_ratio": round(uS / u1, 3),
+        "compile_s_1": round(c1, 2),
+        f"compile_s_{a.seeds}": round(cS, 2),
+    }
+    print(
+        f"{a.env} {a.preset} on {r['platform']}: update 1 seed {u1:.1f} ms, {a.seeds} seeds {uS:.1f} ms "
+        f"-> ratio {uS / u1:.2f} (compile {c1:.1f} s / {cS:.1f} s)",
+        flush=True,
+    )
     if a.train_steps:
-        tcfg = make_config(a.preset, env=a.env, steps=a.train_steps, eval_episodes=0,
-                           checkpoint_every=a.train_steps, log_every=a.train_steps)
+        tcfg = make_config(
+            a.preset,
+            env=a.env,
+            steps=a.train_steps,
+            eval_episodes=0,
+            checkpoint_every=a.train_steps,
+            log_every=a.train_steps,
+        )
         s1, sS = time_training(tcfg, 1), time_training(tcfg, a.seeds)
-        r.update({"train_steps": a.train_steps, "step_ms_1": round(s1, 2), f"step_ms_{a.seeds}": round(sS, 2),
-                  "train_ratio": round(sS / s1, 3)})
-        print(f"training {a.train_steps} steps: 1 seed {s1:.1f} ms/step, {a.seeds} seeds {sS:.1f} ms/step "
-              f"-> ratio {sS / s1:.2f}", flush=True)
+        r.update(
+            {
+                "train_steps": a.train_steps,
+                "step_ms_1": round(s1, 2),
+                f"step_ms_{a.seeds}": round(sS, 2),
+                "train_ratio": round(sS / s1, 3),
+            }
+        )
+        print(
+            f"training {a.train_steps} steps: 1 seed {s1:.1f} ms/step, {a.seeds} seeds {sS:.1f} ms/step "
+            f"-> ratio {sS / s1:.2f}",
+            flush=True,
+        )
     if a.json:
         print(json.dumps(r))
 

@@ -37,8 +37,8 @@ import optax
 from maxentdp import diffusion as dfn
 from maxentdp import envs
 from maxentdp import networks as nets
-from maxentdp.learner import Learner
 from maxentdp.config import make_config
+from maxentdp.learner import Learner
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from update_step import random_batch  # noqa: E402
@@ -128,26 +128,40 @@ def main() -> None:
     p.add_argument("--env", default="HalfCheetah-v5")
     p.add_argument("--updates", type=int, default=6, help="timed updates per precision")
     p.add_argument("--fit-steps", type=int, default=1500, help="Adam steps fitting the critics to the synthetic Q")
-    p.add_argument("--alphas", default="0.2,2,20", help="temperatures at which the QNE weights are compared "
-                   "(0.2 is HalfCheetah's; larger ones stand for critics whose values differ less across candidates)")
+    p.add_argument(
+        "--alphas",
+        default="0.2,2,20",
+        help="temperatures at which the QNE weights are compared "
+        "(0.2 is HalfCheetah's; larger ones stand for critics whose values differ less across candidates)",
+    )
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     env = envs.make_env(a.env)
     od, ad = envs.env_dims(env)
     env.close()
-    agents = {pr: Learner(make_config("paper", env=a.env, matmul_precision=pr), od, ad)
-              for pr in ("float32", "bfloat16")}
+    agents = {
+        pr: Learner(make_config("paper", env=a.env, matmul_precision=pr), od, ad) for pr in ("float32", "bfloat16")
+    }
     st = agents["float32"].init(jax.random.PRNGKey(0))
     critic, fit_loss = fit_critics(st.critic_target, od, ad, a.fit_steps)
     st = st.replace(critic_target=critic)
     batch = random_batch(np.random.default_rng(0), 256, od, ad)
     q32, lp32 = estimates(agents["float32"], st, batch, "float32")
     spread = float(jnp.mean(jnp.std(q32, axis=-1)))
-    out = {"env": a.env, "device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
-           "jax_version": jax.__version__, "fit_mse": fit_loss, "q_mean": float(q32.mean()),
-           "q_spread_over_candidates": spread, "logp_std": float(jnp.std(lp32))}
-    print(f"{a.env} on {out['platform']}: fitted critics (mse {fit_loss:.1f}): Q mean {out['q_mean']:.1f}, std over "
-          f"a state's candidates {spread:.1f}; float32 log pi: mean {float(lp32.mean()):.3f}, std {out['logp_std']:.3f}")
+    out = {
+        "env": a.env,
+        "device": str(jax.devices()[0].device_kind),
+        "platform": jax.devices()[0].platform,
+        "jax_version": jax.__version__,
+        "fit_mse": fit_loss,
+        "q_mean": float(q32.mean()),
+        "q_spread_over_candidates": spread,
+        "logp_std": float(jnp.std(lp32)),
+    }
+    print(
+        f"{a.env} on {out['platform']}: fitted critics (mse {fit_loss:.1f}): Q mean {out['q_mean']:.1f}, std over "
+        f"a state's candidates {spread:.1f}; float32 log pi: mean {float(lp32.mean()):.3f}, std {out['logp_std']:.3f}"
+    )
     alphas = [float(x) for x in a.alphas.split(",")]
     print(f"{'products':14s} {'rms |dQ|':>9s} {'mean |d log pi|':>16s}  QNE weights TV at alpha = {alphas}")
     for name, agent in (("bfloat16", agents["bfloat16"]), ("tf32-emulated", agents["float32"])):
@@ -159,7 +173,13 @@ def main() -> None:
         print(f"{name:14s} {dq:9.3f} {dlp:16.4f}  " + "  ".join(f"{tv[al]:.3f}" for al in alphas))
     t32 = update_ms(agents["float32"], st, batch, a.updates)
     t16 = update_ms(agents["bfloat16"], st, batch, a.updates)
-    out.update({"update_ms_float32": round(t32, 2), "update_ms_bfloat16": round(t16, 2), "speedup_bfloat16": round(t32 / t16, 3)})
+    out.update(
+        {
+            "update_ms_float32": round(t32, 2),
+            "update_ms_bfloat16": round(t16, 2),
+            "speedup_bfloat16": round(t32 / t16, 3),
+        }
+    )
     print(f"update: float32 {t32:.1f} ms, bfloat16 {t16:.1f} ms ({t32 / t16:.2f}x)")
     if a.json:
         print(json.dumps(out))

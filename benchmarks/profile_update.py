@@ -25,8 +25,9 @@ import jax
 import numpy as np
 
 from maxentdp import envs
-from maxentdp.learner import LAYOUTS, Learner
 from maxentdp.config import make_config
+from maxentdp.learner import LAYOUTS, Learner
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from update_step import random_batch  # noqa: E402
 
@@ -65,8 +66,10 @@ def main() -> None:
             continue
         dur[name] += e.get("dur", 0)
         cnt[name] += 1
-    print(f"{a.env} {a.preset} layout={agent.layout} on {jax.devices()[0].platform}: "
-          f"{sum(dur.values()) / 1e3 / a.updates:.1f} ms of ops per update")
+    print(
+        f"{a.env} {a.preset} layout={agent.layout} on {jax.devices()[0].platform}: "
+        f"{sum(dur.values()) / 1e3 / a.updates:.1f} ms of ops per update"
+    )
     print(f"{'ms/update':>10s} {'count':>6s}  op")
     for name, d in dur.most_common(a.top):
         print(f"{d / 1e3 / a.updates:10.1f} {cnt[name] // a.updates:6d}  {name[:100]}")

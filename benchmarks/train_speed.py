@@ -24,23 +24,40 @@ import jax
 import numpy as np
 
 from maxentdp import envs
-from maxentdp.learner import Learner
 from maxentdp.config import make_config
+from maxentdp.learner import Learner
 from maxentdp.replay import ReplayBuffer, predicted_nbytes
 from maxentdp.trainer import train
 
 
 def speed(a) -> dict:
-    cfg = make_config(a.preset, env=a.env, algo=a.algo, steps=a.warmup + a.updates, start_steps=a.warmup,
-                      eval_episodes=0, log_every=max(1, a.updates // 4), checkpoint_every=a.warmup + a.updates)
+    cfg = make_config(
+        a.preset,
+        env=a.env,
+        algo=a.algo,
+        steps=a.warmup + a.updates,
+        start_steps=a.warmup,
+        eval_episodes=0,
+        log_every=max(1, a.updates // 4),
+        checkpoint_every=a.warmup + a.updates,
+    )
     with tempfile.TemporaryDirectory() as d:
         s = train(cfg, Path(d) / "run", progress=False, quiet=True, sync_timing=True)
     sps = s["learning_steps"] / s["learning_wall_s"]
-    return {"env": a.env, "preset": a.preset, "algo": a.algo, "platform": jax.devices()[0].platform,
-            "warmup": a.warmup, "ms_per_step": round(1e3 / sps, 3),
-            "first_update_s": round(s["first_update_s"], 2), "learning_steps": s["learning_steps"], "learning_wall_s": round(s["learning_wall_s"], 2),
-            "steps_per_s": round(sps, 3), "host_overhead_share": round(1 - s["update_share"], 4),
-            "compiles": s["compiles"]}
+    return {
+        "env": a.env,
+        "preset": a.preset,
+        "algo": a.algo,
+        "platform": jax.devices()[0].platform,
+        "warmup": a.warmup,
+        "ms_per_step": round(1e3 / sps, 3),
+        "first_update_s": round(s["first_update_s"], 2),
+        "learning_steps": s["learning_steps"],
+        "learning_wall_s": round(s["learning_wall_s"], 2),
+        "steps_per_s": round(sps, 3),
+        "host_overhead_share": round(1 - s["update_share"], 4),
+        "compiles": s["compiles"],
+    }
 
 
 def memory(a) -> dict:
@@ -54,20 +71,28 @@ def memory(a) -> dict:
     for i in range(0, a.buffer, chunk):  # touch every page, as a full buffer would
         n = min(chunk, a.buffer - i)
         for k, v in rb.data.items():
-            v[i:i + n] = rng.standard_normal(v[i:i + n].shape, dtype=np.float32) if k != "terminated" else 0.0
+            v[i : i + n] = rng.standard_normal(v[i : i + n].shape, dtype=np.float32) if k != "terminated" else 0.0
     rb.size = a.buffer
     agent = Learner(cfg, od, ad)
     st = agent.init(jax.random.PRNGKey(0))
     rss = []
     t = time.time()
-    for i in range(a.updates):
+    for _ in range(a.updates):
         st, m = agent.update(st, rb.sample(rng, cfg.batch_size))
         jax.block_until_ready(m)
         rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
-    return {"env": a.env, "preset": a.preset, "buffer": a.buffer, "predicted_buffer_gib": round(pred / 2**30, 3),
-            "peak_rss_gib": round(rss[-1] / 2**30, 3), "rss_after_first_update_gib": round(rss[0] / 2**30, 3),
-            "rss_growth_after_first_update_mib": round((rss[-1] - rss[0]) / 2**20, 1), "updates": a.updates,
-            "seconds": round(time.time() - t, 1), "compiles": agent.trace_count}
+    return {
+        "env": a.env,
+        "preset": a.preset,
+        "buffer": a.buffer,
+        "predicted_buffer_gib": round(pred / 2**30, 3),
+        "peak_rss_gib": round(rss[-1] / 2**30, 3),
+        "rss_after_first_update_gib": round(rss[0] / 2**30, 3),
+        "rss_growth_after_first_update_mib": round((rss[-1] - rss[0]) / 2**20, 1),
+        "updates": a.updates,
+        "seconds": round(time.time() - t, 1),
+        "compiles": agent.trace_count,
+    }
 
 
 def main():

@@ -13,13 +13,26 @@ from flax import serialization
 
 from maxentdp import diffusion as dfn
 from maxentdp import networks as nets
-from maxentdp.learner import RMS, Learner, alpha_loss, soft_target, ucb_select
 from maxentdp.config import make_config
+from maxentdp.learner import RMS, Learner, alpha_loss, soft_target, ucb_select
 
 OBS, ACT = 5, 2
-TINY = dict(env="Pendulum-v1", actor_hidden=(32, 32), time_hidden=(16, 16), fourier_features=8,
-            critic_hidden=(32, 32), rnd_hidden=(32,), rnd_embed=8, batch_size=16, qne_candidates=8,
-            logprob_samples=3, logprob_steps=4, diffusion_steps=5, steps=100, start_steps=20)
+TINY = dict(
+    env="Pendulum-v1",
+    actor_hidden=(32, 32),
+    time_hidden=(16, 16),
+    fourier_features=8,
+    critic_hidden=(32, 32),
+    rnd_hidden=(32,),
+    rnd_embed=8,
+    batch_size=16,
+    qne_candidates=8,
+    logprob_samples=3,
+    logprob_steps=4,
+    diffusion_steps=5,
+    steps=100,
+    start_steps=20,
+)
 
 
 def tiny(**kw):
@@ -28,16 +41,18 @@ def tiny(**kw):
 
 def batch(key=0, B=16, term=None):
     r = np.random.default_rng(key)
-    return {"obs": r.normal(size=(B, OBS)).astype(np.float32),
-            "action": r.uniform(-1, 1, (B, ACT)).astype(np.float32),
-            "reward": r.normal(size=B).astype(np.float32),
-            "next_obs": r.normal(size=(B, OBS)).astype(np.float32),
-            "terminated": (np.zeros(B) if term is None else term).astype(np.float32)}
+    return {
+        "obs": r.normal(size=(B, OBS)).astype(np.float32),
+        "action": r.uniform(-1, 1, (B, ACT)).astype(np.float32),
+        "reward": r.normal(size=B).astype(np.float32),
+        "next_obs": r.normal(size=(B, OBS)).astype(np.float32),
+        "terminated": (np.zeros(B) if term is None else term).astype(np.float32),
+    }
 
 
 def test_soft_target_by_hand():
     r = jnp.array([1.0, 2.0, -1.0])
-    term = jnp.array([0.0, 1.0, 0.0])   # the third transition was *truncated*: it still bootstraps
+    term = jnp.array([0.0, 1.0, 0.0])  # the third transition was *truncated*: it still bootstraps
     q = jnp.array([10.0, 10.0, 4.0])
     lp = jnp.array([-2.0, 5.0, 1.0])
     y = soft_target(r, term, q, lp, 0.5, 0.9)
@@ -60,7 +75,7 @@ def test_update_compiles_once_and_changes_everything():
     assert not np.allclose(a0["main"][0]["kernel"], st.actor["main"][0]["kernel"])
     assert not np.allclose(c0[0]["kernel"], st.critic[0]["kernel"])
     assert float(st.log_alpha) != la0
-    assert list(ag.metric_names) == [k for k in m if k != "ok"]      # the update's order, once
+    assert list(ag.metric_names) == [k for k in m if k != "ok"]  # the update's order, once
     assert ag.trace_count == 1
 
 
@@ -68,15 +83,21 @@ def test_metric_names_come_from_the_update_in_the_format_1_column_order():
     # The names are read off the update (no hand-written list); their order is metrics.csv's, as in the
     # committed format-1 run; reading them neither compiles nor counts as a compilation of the update.
     from pathlib import Path
+
     from maxentdp.trainer import read_run_config
+
     fixture = Path(__file__).parent / "fixtures" / "run_v1"
     info = json.loads((fixture / "config.json").read_text())
     ag = Learner(read_run_config(fixture), info["obs_dim"], info["act_dim"])
     header = (fixture / "metrics.csv").read_text().splitlines()[0].split(",")
-    assert list(ag.metric_names) == header[1:header.index("train/episode_return")]
+    assert list(ag.metric_names) == header[1 : header.index("train/episode_return")]
     full = Learner(tiny(auto_alpha=True, rnd=True), OBS, ACT)
-    assert full.metric_names[-4:] == ("temperature/alpha_loss", "explore/rnd_bonus", "explore/rnd_bonus_raw",
-                                      "explore/rnd_loss")
+    assert full.metric_names[-4:] == (
+        "temperature/alpha_loss",
+        "explore/rnd_bonus",
+        "explore/rnd_bonus_raw",
+        "explore/rnd_loss",
+    )
     assert full.trace_count == 0
     full.update(full.init(jax.random.PRNGKey(0)), batch(0))
     assert full.trace_count == 1
@@ -96,12 +117,11 @@ def test_update_target_uses_min_of_two_target_critics():
 
 
 def test_ucb_select_by_hand():
-    qs = jnp.array([[1.0, 2.0, 0.0],
-                    [1.0, 2.0, 3.0]])   # (E=2, M=3): means 1, 2, 1.5 ; stds 0, 0, 1.5
+    qs = jnp.array([[1.0, 2.0, 0.0], [1.0, 2.0, 3.0]])  # (E=2, M=3): means 1, 2, 1.5 ; stds 0, 0, 1.5
     i0, _ = ucb_select(qs, 0.0)
     i1, sd = ucb_select(qs, 1.0)
-    assert int(i0) == 1                  # mean only
-    assert int(i1) == 2                  # 1.5 + 1.5 > 2
+    assert int(i0) == 1  # mean only
+    assert int(i1) == 2  # 1.5 + 1.5 > 2
     np.testing.assert_allclose(sd, [0.0, 0.0, 1.5])
 
 
@@ -128,7 +148,7 @@ def test_ucb_zero_is_the_baseline_and_positive_picks_the_best_candidate():
 
 
 def test_alpha_gradient_by_hand():
-    logp = jnp.array([1.0, 3.0])          # entropy -2 ; target -1 -> entropy below target
+    logp = jnp.array([1.0, 3.0])  # entropy -2 ; target -1 -> entropy below target
     g = jax.grad(alpha_loss)(jnp.log(0.5), logp, -1.0)
     # dJ/dlog_alpha = -alpha * (mean(logp) + H) = -0.5 * (2 - 1)
     np.testing.assert_allclose(g, -0.5, rtol=1e-6)
@@ -140,11 +160,12 @@ def test_autotuning_moves_alpha_toward_the_target_entropy(sig, direction):
     # A 2-d Gaussian policy with the exact noise predictor: entropy d/2 log(2 pi e sig^2).
     # sig = 0.05 -> entropy -3.2 < target -2 : alpha must rise ; sig = 0.6 -> 1.82 > -2 : alpha must fall.
     import optax
+
     mu = jnp.zeros(2)
 
     def eps_fn(a_t, logsnr):
         ab = jax.nn.sigmoid(logsnr)[..., None]
-        return jnp.sqrt(1 - ab) * (a_t - jnp.sqrt(ab) * mu) / (ab * sig ** 2 + 1 - ab)
+        return jnp.sqrt(1 - ab) * (a_t - jnp.sqrt(ab) * mu) / (ab * sig**2 + 1 - ab)
 
     a = jnp.clip(sig * jax.random.normal(jax.random.PRNGKey(0), (256, 2)), -0.99, 0.99)
     logp = dfn.log_prob(eps_fn, jax.random.PRNGKey(1), a, 20, 20, "midpoint")
@@ -222,13 +243,19 @@ def test_save_load_in_a_fresh_process_gives_the_same_action_and_update(tmp_path)
     _, a, _ = ag.act(st, jnp.ones(OBS))
     st2, m = ag.update(st, batch(7))
     import os
-    out = subprocess.run([sys.executable, "-c", SAVE_LOAD.format(tests=os.path.dirname(__file__), path=str(path))],
-                         capture_output=True, text=True, check=True)
+
+    out = subprocess.run(
+        [sys.executable, "-c", SAVE_LOAD.format(tests=os.path.dirname(__file__), path=str(path))],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     got = json.loads(out.stdout.strip().splitlines()[-1])
     np.testing.assert_array_equal(np.asarray(a), np.asarray(got["a"], np.float32))
     assert got["crit"] == float(m["train/critic_loss"])
-    np.testing.assert_array_equal(np.asarray(st2.actor["main"][0]["kernel"]).ravel()[:5],
-                                  np.asarray(got["k"], np.float32))
+    np.testing.assert_array_equal(
+        np.asarray(st2.actor["main"][0]["kernel"]).ravel()[:5], np.asarray(got["k"], np.float32)
+    )
 
 
 def test_chunked_logprob_equals_the_unchunked_reference():
@@ -241,8 +268,9 @@ def test_chunked_logprob_equals_the_unchunked_reference():
     ag.policy.chunk_logprob = False
     plain = ag.policy.log_prob(st.actor, obs, a, jax.random.PRNGKey(2))
     # and both against the literal reference: concat-input network and the same noise
-    ref = dfn.log_prob(lambda x, l: nets.noise_apply(st.actor, obs[:, None, :], x, l),
-                       jax.random.PRNGKey(2), a, 5, 6, "paper")
+    ref = dfn.log_prob(
+        lambda x, l: nets.noise_apply(st.actor, obs[:, None, :], x, l), jax.random.PRNGKey(2), a, 5, 6, "paper"
+    )
     np.testing.assert_allclose(fast, plain, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(fast, ref, rtol=1e-5, atol=1e-4)
 
@@ -253,7 +281,7 @@ def test_blocked_and_flat_layouts_make_the_same_update(extra):
     # other) against the accelerator layout (one batch each, critics vmapped): same state, batch and key.
     c = tiny(qne_candidates=1024, logprob_samples=4, logprob_steps=5, batch_size=16, **extra)
     blocked, flat = Learner(c, OBS, ACT, layout="blocked"), Learner(c, OBS, ACT, layout="flat")
-    assert blocked.policy.qne_chunk(16, 1024) == 8 and flat.policy.qne_chunk(16, 1024) == 16   # two blocks of 8
+    assert blocked.policy.qne_chunk(16, 1024) == 8 and flat.policy.qne_chunk(16, 1024) == 16  # two blocks of 8
     assert blocked.loop_critics and blocked.policy.chunk_logprob and blocked.policy.loop_critics
     assert not (flat.loop_critics or flat.policy.chunk_logprob or flat.policy.loop_critics)
     st = blocked.init(jax.random.PRNGKey(0))
@@ -294,12 +322,16 @@ def test_fast_sampler_equals_the_reference_network():
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(9, OBS)), jnp.float32)
     T = ag.cfg.diffusion_steps
     ls = dfn.sampler_logsnr(T)
-    ref = dfn.ddpm_sample(lambda x, i: nets.noise_apply(st.actor, obs, x, jnp.full(x.shape[:-1], ls[i])),
-                          jax.random.PRNGKey(4), (9, ACT), T)
+    ref = dfn.ddpm_sample(
+        lambda x, i: nets.noise_apply(st.actor, obs, x, jnp.full(x.shape[:-1], ls[i])),
+        jax.random.PRNGKey(4),
+        (9, ACT),
+        T,
+    )
     np.testing.assert_allclose(ag.policy.sample(st.actor, obs, jax.random.PRNGKey(4)), ref, atol=1e-5)
 
 
-@pytest.mark.parametrize("K", [16, 2048])   # 2048 candidates -> blocks of 4 states (the chunked path)
+@pytest.mark.parametrize("K", [16, 2048])  # 2048 candidates -> blocks of 4 states (the chunked path)
 def test_qne_fast_path_equals_reference(K):
     ag = Learner(tiny(qne_candidates=K), OBS, ACT)
     assert (ag.policy.qne_chunk(16, K) < 16) == (K == 2048)
@@ -316,8 +348,9 @@ def test_qne_fast_path_equals_reference(K):
 
 def test_sac_policy_density_and_update():
     from maxentdp.policies.gaussian import GaussianPolicy
+
     ag = Learner(tiny(algo="sac"), OBS, ACT)
-    assert isinstance(ag.policy, GaussianPolicy) and ag.cfg.auto_alpha      # SAC always tunes its temperature
+    assert isinstance(ag.policy, GaussianPolicy) and ag.cfg.auto_alpha  # SAC always tunes its temperature
     st = ag.init(jax.random.PRNGKey(0))
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(64, OBS)), jnp.float32)
     a, logp = ag.policy.rsample(st.actor, obs, jax.random.PRNGKey(1))
@@ -341,8 +374,9 @@ def _dot_lines(agent, st, b):
     return [line for line in text.splitlines() if "stablehlo.dot_general" in line]
 
 
-@pytest.mark.parametrize("precision,marker", [("float32", "precision = [HIGHEST, HIGHEST]"),
-                                              ("tensorfloat32", "precision = [HIGH, HIGH]")])
+@pytest.mark.parametrize(
+    "precision,marker", [("float32", "precision = [HIGHEST, HIGHEST]"), ("tensorfloat32", "precision = [HIGH, HIGH]")]
+)
 def test_every_product_of_the_update_carries_the_configured_precision(precision, marker):
     # float32 (the default) must be *asked for*: JAX's default precision computes float32 products with
     # TF32 on recent NVIDIA GPUs. The lowered update is the same program on every platform, so this CPU
@@ -359,16 +393,16 @@ def test_bfloat16_products_round_the_operands_and_stay_close_to_float32():
     st = a32.init(jax.random.PRNGKey(0))
     lines = _dot_lines(a16, st, batch(0))
 
-    def bf16_products(lines):     # bf16 operands, float32 results
+    def bf16_products(lines):  # bf16 operands, float32 results
         return [x for x in lines if "xbf16>, tensor<" in x and x.rstrip().endswith("xf32>")]
 
     assert bf16_products(lines), lines[:3]
-    sac = Learner(tiny(algo="sac", matmul_precision="bfloat16"), OBS, ACT)   # the SAC baseline: the same products
+    sac = Learner(tiny(algo="sac", matmul_precision="bfloat16"), OBS, ACT)  # the SAC baseline: the same products
     assert bf16_products(_dot_lines(sac, sac.init(jax.random.PRNGKey(0)), batch(0)))
     b = batch(0)
     s32, m32 = jax.jit(a32._update)(st, b)
     s16, m16 = jax.jit(a16._update)(st, b)
-    assert float(m32["train/critic_loss"]) != float(m16["train/critic_loss"])     # the setting took effect
+    assert float(m32["train/critic_loss"]) != float(m16["train/critic_loss"])  # the setting took effect
     for k in ("train/critic_loss", "train/actor_loss", "train/q_mean", "train/logp_next"):
         np.testing.assert_allclose(m16[k], m32[k], rtol=3e-2, atol=3e-2, err_msg=k)
     # Outside any agent function the networks compute in float32.

@@ -10,7 +10,6 @@ import pytest
 import maxentdp
 from maxentdp import checkpoint as ckpt
 from maxentdp.errors import CheckpointError, ConfigError, RunDirError
-
 from test_train import TINY
 
 README = Path(__file__).resolve().parent.parent / "README.md"
@@ -20,8 +19,14 @@ FIXTURE = Path(__file__).parent / "fixtures" / "run_v1"
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     rd = tmp_path_factory.mktemp("api") / "ip"
-    r = maxentdp.train(env="InvertedPendulum-v5", steps=150, run_dir=str(rd), progress=False, quiet=True,
-                       **{**TINY, "eval_episodes": 1})
+    r = maxentdp.train(
+        env="InvertedPendulum-v5",
+        steps=150,
+        run_dir=str(rd),
+        progress=False,
+        quiet=True,
+        **{**TINY, "eval_episodes": 1},
+    )
     return r
 
 
@@ -33,7 +38,7 @@ def test_train_returns_the_run_and_load_acts(tiny_run):
     one = policy.act(np.zeros(4))
     assert one.shape == (1,) and one.dtype == np.float32
     batch = policy.act(np.zeros((6, 4)), candidates=1)
-    assert batch.shape == (6, 1) and len(np.unique(batch)) > 1        # independent samples per row
+    assert batch.shape == (6, 1) and len(np.unique(batch)) > 1  # independent samples per row
     assert np.all(np.abs(batch) <= 3.0) and np.any(np.abs(batch) > 1.0)  # rescaled from [-1, 1] to [-3, 3]
     assert policy.act(np.zeros((2, 4)), candidates=4).shape == (2, 1)
     # the same seed gives the same actions; the policy's key advances between calls
@@ -48,11 +53,15 @@ def test_train_returns_the_run_and_load_acts(tiny_run):
 def test_act_maps_actions_as_training_does(tiny_run):
     """Policy.act(candidates=1) = the rescaled policy sample that the trainer would send to the env."""
     import jax
+
     policy = maxentdp.load(tiny_run["run_dir"], seed=3)
     obs = np.linspace(-0.1, 0.1, 8).reshape(2, 4).astype(np.float32)
     k = jax.random.split(jax.random.PRNGKey(3))[1]
-    raw = np.asarray(jax.vmap(lambda o, kk: policy._agent.policy.sample(policy._state.actor, o[None], kk)[0])(
-        obs, jax.random.split(k, 2)))
+    raw = np.asarray(
+        jax.vmap(lambda o, kk: policy._agent.policy.sample(policy._state.actor, o[None], kk)[0])(
+            obs, jax.random.split(k, 2)
+        )
+    )
     assert np.allclose(policy.act(obs, candidates=1), 3.0 * raw, atol=1e-6)
 
 
@@ -62,7 +71,7 @@ def test_train_refuses_bad_options_as_the_cli_does(tmp_path):
         maxentdp.train(env="InvertedPendulum-v5", stepz=100, run_dir=rd)
     with pytest.raises(ConfigError, match=r"Invalid steps='100' \(--steps\): expected an integer"):
         maxentdp.train(env="InvertedPendulum-v5", steps="100", run_dir=rd)
-    with pytest.raises(ConfigError, match=r"Invalid --batch-size=0"):   # the CLI's own message
+    with pytest.raises(ConfigError, match=r"Invalid --batch-size=0"):  # the CLI's own message
         maxentdp.train(env="InvertedPendulum-v5", batch_size=0, run_dir=rd)
     with pytest.raises(ConfigError, match="expected a list of integers"):
         maxentdp.train(env="InvertedPendulum-v5", actor_hidden="256,256", run_dir=rd)
@@ -83,6 +92,7 @@ def test_load_refuses_foreign_missing_and_newer_dirs(tmp_path):
     shutil.copytree(FIXTURE, newer)
     latest = ckpt.list_checkpoints(newer / "checkpoints")[-1]
     import json
+
     meta = json.loads((latest / "meta.json").read_text())
     meta["format_version"] = 99
     (latest / "meta.json").write_text(json.dumps(meta))
@@ -97,6 +107,7 @@ def test_the_trainer_module_and_the_api_function_coexist():
 
     import maxentdp.trainer
     from maxentdp.trainer import evaluate_run  # noqa: F401
+
     assert callable(maxentdp.train) and not isinstance(maxentdp.train, types.ModuleType) and callable(maxentdp.load)
     assert isinstance(maxentdp.trainer, types.ModuleType) and maxentdp.train is not maxentdp.trainer.train
 
@@ -105,8 +116,9 @@ def test_readme_example(tmp_path, monkeypatch):
     """The README's Python block, run as written, with tiny networks and step counts injected into its
     train() call (its other lines run unchanged) so that it takes seconds."""
     text = README.read_text()
-    block = re.search(r"<!-- tested by tests/test_api.py::test_readme_example.*?-->\n```python\n(.*?)```", text,
-                      re.S).group(1)
+    block = re.search(
+        r"<!-- tested by tests/test_api.py::test_readme_example.*?-->\n```python\n(.*?)```", text, re.S
+    ).group(1)
     real = maxentdp.train
 
     def tiny_train(**kw):

@@ -28,8 +28,13 @@ OPTIONS = options()
 
 def run(*args, timeout=300):
     """A real ``python -m maxentdp.cli`` process."""
-    return subprocess.run([sys.executable, "-m", "maxentdp.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=os.environ.copy())
+    return subprocess.run(
+        [sys.executable, "-m", "maxentdp.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=os.environ.copy(),
+    )
 
 
 def cli(capsys, *argv):
@@ -49,6 +54,7 @@ def one_paragraph(err: str) -> bool:
 # --------------------------------------------------------------------------------------------
 # Help and parsing: every option of Config
 # --------------------------------------------------------------------------------------------
+
 
 def _train_parser():
     p = build_parser()
@@ -122,12 +128,13 @@ def test_every_option_parses_into_its_config_field():
     for o in OPTIONS:
         assert getattr(args, o.name) == values[o.name], o.name
         assert values[o.name] != o.default, o.name
-    validate(Config(**values))   # the values above are valid: no declaration refuses more than it says
+    validate(Config(**values))  # the values above are valid: no declaration refuses more than it says
 
 
 # --------------------------------------------------------------------------------------------
 # Bounds: derived from each option's declaration
 # --------------------------------------------------------------------------------------------
+
 
 def _out_of_bounds(o) -> list:
     """Values just outside what ``o`` declares it accepts."""
@@ -188,7 +195,7 @@ def test_validate_accepts_the_edges_of_each_bound(o):
         assert o.bounds.problem(v) is None, (o.name, v)
         try:
             validate(dataclasses.replace(Config(), **{o.name: v}))
-        except ConfigError as e:     # a rule between options may object (--steps 1 < --start-steps), not o itself
+        except ConfigError as e:  # a rule between options may object (--steps 1 < --start-steps), not o itself
             assert e.field != o.name, (o.name, v, e)
 
 
@@ -196,23 +203,45 @@ def test_validate_accepts_the_edges_of_each_bound(o):
 KNOWN_MESSAGES = [
     ("seed", -1, "Invalid --seed=-1: a seed must be an integer from 0 to 4294967295. For example --seed 0."),
     ("steps", 0, "Invalid --steps=0: it must be a positive integer. Pass a whole number of at least 1."),
-    ("eval_episodes", -1, "Invalid --eval-episodes=-1: it must be a non-negative integer. Pass 0 to disable "
-                          "evaluation."),
+    (
+        "eval_episodes",
+        -1,
+        "Invalid --eval-episodes=-1: it must be a non-negative integer. Pass 0 to disable evaluation.",
+    ),
     ("fourier_features", 7, "Invalid --fourier-features=7: it must be even (cos and sin halves). Pass an even number."),
     ("gamma", 1.5, "Invalid --gamma=1.5: it must lie in [0, 1]. The paper uses 0.99."),
     ("tau", 0.0, "Invalid --tau=0.0: it must lie in (0, 1]. The paper uses 0.005."),
-    ("critic_lr", 0.0, "Invalid --critic-lr=0.0: a learning rate must be a positive finite number. The paper uses "
-                       "3e-4."),
-    ("temperature", -1.0, "Invalid --temperature=-1.0: the temperature must be a positive finite number. For "
-                          "example 0.05."),
-    ("target_entropy", math.nan, "Invalid --target-entropy=nan: the target entropy must be a finite number. Leave "
-                                 "it out for -dim(A)."),
-    ("ucb_coef", -1.0, "Invalid --ucb-coef=-1.0: an exploration coefficient must be a non-negative finite number. "
-                       "Pass 0 to turn it off."),
-    ("actor_hidden", (), "Invalid --actor-hidden=(): hidden sizes must be a non-empty list of positive integers. For "
-                         "example 256,256."),
-    ("wandb_project", " ", "Invalid --wandb-project=' ': it must be a non-empty name. For example --wandb-project "
-                           "maxentdp."),
+    (
+        "critic_lr",
+        0.0,
+        "Invalid --critic-lr=0.0: a learning rate must be a positive finite number. The paper uses 3e-4.",
+    ),
+    (
+        "temperature",
+        -1.0,
+        "Invalid --temperature=-1.0: the temperature must be a positive finite number. For example 0.05.",
+    ),
+    (
+        "target_entropy",
+        math.nan,
+        "Invalid --target-entropy=nan: the target entropy must be a finite number. Leave it out for -dim(A).",
+    ),
+    (
+        "ucb_coef",
+        -1.0,
+        "Invalid --ucb-coef=-1.0: an exploration coefficient must be a non-negative finite number. "
+        "Pass 0 to turn it off.",
+    ),
+    (
+        "actor_hidden",
+        (),
+        "Invalid --actor-hidden=(): hidden sizes must be a non-empty list of positive integers. For example 256,256.",
+    ),
+    (
+        "wandb_project",
+        " ",
+        "Invalid --wandb-project=' ': it must be a non-empty name. For example --wandb-project maxentdp.",
+    ),
     ("algo", "ppo", "Invalid --algo='ppo': it must be one of ['maxentdp', 'sac']. Pick one of those."),
 ]
 
@@ -224,15 +253,18 @@ def test_known_messages(name, value, msg):
     assert str(e.value) == msg
 
 
-@pytest.mark.parametrize("name,value", [(n, v) for n, v in BOUNDED if not isinstance(v, str)],
-                         ids=[f"{n}={v!r}" for n, v in BOUNDED if not isinstance(v, str)])
+@pytest.mark.parametrize(
+    "name,value",
+    [(n, v) for n, v in BOUNDED if not isinstance(v, str)],
+    ids=[f"{n}={v!r}" for n, v in BOUNDED if not isinstance(v, str)],
+)
 def test_cli_refuses_each_value_out_of_bounds(tmp_path, capsys, name, value):
     o = next(o for o in OPTIONS if o.name == name)
     rd = tmp_path / "never"
     rc, _, err = cli(capsys, "train", "--run-dir", str(rd), "--no-progress", *_argv(o, value))
     assert rc == 2, (rc, err)
     if isinstance(value, float) and typing.get_type_hints(Config)[name] is int:
-        assert f"argument {o.flag}: invalid int value" in err, err   # argparse refuses it itself
+        assert f"argument {o.flag}: invalid int value" in err, err  # argparse refuses it itself
     else:
         assert one_paragraph(err) and f"Invalid {o.flag}=" in err, err
     assert not rd.exists()
@@ -339,6 +371,7 @@ def test_train_resume_extend_and_eval(tmp_path, capsys):
 # --------------------------------------------------------------------------------------------
 # A real process: the module entry point and the exit status a shell sees
 # --------------------------------------------------------------------------------------------
+
 
 def test_entry_point_in_a_real_process(tmp_path):
     r = run("train", "--help", timeout=120)

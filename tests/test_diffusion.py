@@ -7,23 +7,24 @@ import pytest
 
 from maxentdp import diffusion as dfn
 
-
 # ---------------------------------------------------------------------------------------------
 # Closed-form helpers: a Gaussian policy N(mu, sig^2 I) well inside the box. Its noisy marginals
 # are N(sqrt(ab) mu, (ab sig^2 + 1 - ab) I), so the optimal noise prediction is
 # E[eps | a_t] = sqrt(1 - ab) (a_t - sqrt(ab) mu) / (ab sig^2 + 1 - ab).
 # ---------------------------------------------------------------------------------------------
 
+
 def gauss_eps(mu, sig):
     def eps_fn(a_t, logsnr):
         ab = jax.nn.sigmoid(logsnr)[..., None]
-        return jnp.sqrt(1 - ab) * (a_t - jnp.sqrt(ab) * mu) / (ab * sig ** 2 + 1 - ab)
+        return jnp.sqrt(1 - ab) * (a_t - jnp.sqrt(ab) * mu) / (ab * sig**2 + 1 - ab)
+
     return eps_fn
 
 
 def gauss_logpdf(a, mu, sig):
     d = a.shape[-1]
-    return -0.5 * d * np.log(2 * np.pi * sig ** 2) - np.sum((a - mu) ** 2, -1) / (2 * sig ** 2)
+    return -0.5 * d * np.log(2 * np.pi * sig**2) - np.sum((a - mu) ** 2, -1) / (2 * sig**2)
 
 
 def policy_samples(mu, sig, n, key=1):
@@ -36,9 +37,12 @@ def test_schedule_hand_values():
     t = jnp.array([0.0, 1e-3, 0.25, 0.5, 0.9946])
     expect = [1.0, 0.9999587157751781, 0.8470121613269047, 0.4938435904406378, 7.082122865223444e-05]
     np.testing.assert_allclose(dfn.alpha_bar(t), expect, rtol=2e-5)
-    np.testing.assert_allclose(dfn.logsnr_from_alpha_bar(dfn.alpha_bar(t[1:])),
-                               [10.094988811460121, 1.7113566202316002, -0.024626882811514254, -9.555280938750126],
-                               rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(
+        dfn.logsnr_from_alpha_bar(dfn.alpha_bar(t[1:])),
+        [10.094988811460121, 1.7113566202316002, -0.024626882811514254, -9.555280938750126],
+        rtol=1e-3,
+        atol=1e-3,
+    )
     ab_prev, ab = dfn.sampler_grid(20)
     assert ab.shape == (20,) and ab_prev.shape == (20,)
     np.testing.assert_allclose(ab_prev[1:], ab[:-1])
@@ -86,9 +90,9 @@ def test_logprob_paper_rule_converges_as_T_grows(sig, d):
     for T in (20, 50, 200, 1000):
         est = dfn.log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, T, "paper")
         bias.append(abs(float(est.mean()) - true))
-    assert bias[0] > 0.1                       # the known bias of the one-end rule at T = 20 ...
-    assert all(b1 > b2 for b1, b2 in zip(bias, bias[1:])), bias   # ... shrinks as T grows ...
-    assert bias[-1] < 0.06, bias               # ... and the limit is right
+    assert bias[0] > 0.1  # the known bias of the one-end rule at T = 20 ...
+    assert all(b1 > b2 for b1, b2 in zip(bias, bias[1:])), bias  # ... shrinks as T grows ...
+    assert bias[-1] < 0.06, bias  # ... and the limit is right
 
 
 @pytest.mark.parametrize("sig,d", [(0.1, 2), (0.2, 1), (0.15, 3), (0.1, 6)])
@@ -132,7 +136,7 @@ def truncated_normal_mean(lo, hi):
     float32 erfcx returns 0 on [9.19, 9.42].)"""
     from jax.scipy.special import ndtr
 
-    def mills(x):                                    # Q(x) / phi(x), x >= 0
+    def mills(x):  # Q(x) / phi(x), x >= 0
         t = jnp.maximum(x, 5.0)
         cf = t
         for k in range(40, 0, -1):
@@ -142,9 +146,9 @@ def truncated_normal_mean(lo, hi):
 
     flip = lo + hi < 0
     L, U = jnp.where(flip, -hi, lo), jnp.where(flip, -lo, hi)
-    D = jnp.exp(-0.5 * (U - L) * (U + L))            # phi(U) / phi(L), in (0, 1]
+    D = jnp.exp(-0.5 * (U - L) * (U + L))  # phi(U) / phi(L), in (0, 1]
     Ln = jnp.minimum(L, 0.0)
-    body = jnp.exp(-0.5 * Ln ** 2) / np.sqrt(2 * np.pi) * (1 - D) / (ndtr(U) - ndtr(Ln))
+    body = jnp.exp(-0.5 * Ln**2) / np.sqrt(2 * np.pi) * (1 - D) / (ndtr(U) - ndtr(Ln))
     tail = (1 - D) / (mills(jnp.maximum(L, 0.0)) - mills(U) * D)
     m = jnp.where(L > 0, tail, body)
     return jnp.where(flip, -m, m)
@@ -162,6 +166,7 @@ def uniform_eps(a_t, logsnr):
 def test_uniform_noise_prediction_is_the_truncated_normal_mean():
     # the closed-form predictor of the next test against scipy (float64), at every noise level of the estimator
     from scipy import stats
+
     a_t = np.random.default_rng(0).normal(size=(4000, 1)).astype(np.float32) * 3
     for lsnr in (-9.56, -3.0, 0.0, 3.0, 6.0, 10.09):
         ab = float(jax.nn.sigmoid(jnp.float32(lsnr)))
@@ -204,9 +209,9 @@ def test_qne_matches_the_boltzmann_noise(t):
     a_t = jnp.sqrt(ab) * a0 + jnp.sqrt(1 - ab) * jax.random.normal(k2, (B, 2))
     eps_k, cand = dfn.qne_candidates(k3, a_t, ab, K)
     assert cand.shape == (B, K, 2) and float(jnp.max(jnp.abs(cand))) <= 1.0
-    q = -alpha * jnp.sum((cand - c) ** 2, -1) / (2 * sig ** 2)
+    q = -alpha * jnp.sum((cand - c) ** 2, -1) / (2 * sig**2)
     est, w = dfn.qne_target(q, eps_k, alpha)
-    exact = jnp.sqrt(1 - ab) * (a_t - jnp.sqrt(ab) * c) / (ab * sig ** 2 + 1 - ab)
+    exact = jnp.sqrt(1 - ab) * (a_t - jnp.sqrt(ab) * c) / (ab * sig**2 + 1 - ab)
     np.testing.assert_allclose(w.sum(-1), 1.0, rtol=1e-5)
     err = np.abs(np.asarray(est - exact))
     assert np.median(err) < 0.03, np.median(err)

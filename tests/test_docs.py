@@ -15,7 +15,7 @@ README = Path(__file__).resolve().parent.parent / "README.md"
 def test_readme_options_table_is_current():
     text = README.read_text()
     assert docs_tables.BEGIN in text and docs_tables.END in text
-    current = text[text.index(docs_tables.BEGIN):text.index(docs_tables.END) + len(docs_tables.END)]
+    current = text[text.index(docs_tables.BEGIN) : text.index(docs_tables.END) + len(docs_tables.END)]
     assert current == docs_tables.section(), "README's options table is stale: run `python -m maxentdp.docs_tables`"
 
 
@@ -44,7 +44,7 @@ def test_metrics_tables_are_current():
     for name, begin, end, make in docs_tables.GENERATED:
         text = (ROOT / name).read_text()
         assert text.count(begin) == 1 and text.count(end) == 1, f"{name} lacks its generated section {begin}"
-        current = text[text.index(begin):text.index(end) + len(end)]
+        current = text[text.index(begin) : text.index(end) + len(end)]
         assert current == make(), f"{name}'s generated table is stale: run `python -m maxentdp.docs_tables --write`"
 
 
@@ -56,7 +56,7 @@ def test_metrics_table_lists_the_columns_a_run_writes():
     rows = dict(docs_tables.metric_rows())
     cfg = make_config("fast", auto_alpha=True, rnd=True, ucb_coef=0.1)
     header = metric_columns(Learner(cfg, 3, 2))
-    assert list(rows)[:len(header)] == header              # every column, in metrics.csv's order
+    assert list(rows)[: len(header)] == header  # every column, in metrics.csv's order
     assert rows["train/critic_loss"] == rows["train/episodes"] == rows["eval/return_mean"] == "always"
     assert rows["temperature/alpha_loss"] == "with `--auto-alpha`" and rows["explore/rnd_loss"] == "with `--rnd`"
     assert rows["explore/q_std"] == "with `--ucb-coef` > 0" and rows["perf/update_share"] == "TensorBoard only"
@@ -101,13 +101,25 @@ ALLOWED_OUTSIDE_REFERENCE: set[str] = set()
 def _checked_files() -> list[str]:
     """Files under CHECKED that git tracks or would (every file there when the tree is not a git checkout)."""
     try:
-        out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "--", *CHECKED],
-                             cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+        out = subprocess.run(
+            ["git", "ls-files", "--cached", "--others", "--exclude-standard", "--", *CHECKED],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.split()
     except (OSError, subprocess.CalledProcessError):
-        out = [str(p.relative_to(ROOT)) for c in CHECKED for p in
-               ([ROOT / c] if (ROOT / c).is_file() else (ROOT / c).rglob("*")) if p.is_file()]
-    return sorted(f for f in out if Path(f).suffix in TEXT_SUFFIXES and "__pycache__" not in f
-                  and ".egg-info" not in f and (ROOT / f).is_file())
+        out = [
+            str(p.relative_to(ROOT))
+            for c in CHECKED
+            for p in ([ROOT / c] if (ROOT / c).is_file() else (ROOT / c).rglob("*"))
+            if p.is_file()
+        ]
+    return sorted(
+        f
+        for f in out
+        if Path(f).suffix in TEXT_SUFFIXES and "__pycache__" not in f and ".egg-info" not in f and (ROOT / f).is_file()
+    )
 
 
 def _citing_files() -> dict[str, list[int]]:
@@ -124,8 +136,10 @@ def test_no_citation_of_a_file_outside_the_repository():
     files = _checked_files()
     assert "README.md" in files and "docs/algorithm.md" in files and "src/maxentdp/diffusion.py" in files
     bad = {f: hits for f, hits in _citing_files().items() if f not in ALLOWED_OUTSIDE_REFERENCE}
-    assert not bad, ("these lines cite an algorithm reference that is not in the repository; cite the paper "
-                     f"and/or docs/algorithm.md §N instead: {bad}")
+    assert not bad, (
+        "these lines cite an algorithm reference that is not in the repository; cite the paper "
+        f"and/or docs/algorithm.md §N instead: {bad}"
+    )
 
 
 def test_outside_reference_allowlist_is_current():
@@ -152,9 +166,10 @@ def test_algorithm_page_is_linked_and_its_sections_exist():
 
 def _is_module(name: str) -> bool:
     import importlib.util
+
     try:
         return importlib.util.find_spec(name) is not None
-    except ImportError:      # a parent is a module, not a package
+    except ImportError:  # a parent is a module, not a package
         return False
 
 
@@ -164,7 +179,8 @@ def test_algorithm_page_names_only_functions_that_exist():
     page = (ROOT / "docs" / "algorithm.md").read_text()
     src = ROOT / "src" / "maxentdp"
     modules = {p.stem for p in src.glob("*.py")} | {p.parent.name for p in src.glob("*/__init__.py")}
-    names = set(re.findall(r"`((?:%s)(?:\.[A-Za-z_]\w*)+)`" % "|".join(sorted(modules)), page))
+    alternatives = "|".join(sorted(modules))
+    names = set(re.findall(rf"`((?:{alternatives})(?:\.[A-Za-z_]\w*)+)`", page))
     assert len(names) > 30 and any(n.startswith("policies.") for n in names)
     for name in sorted(names):
         parts = name.split(".")

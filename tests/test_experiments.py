@@ -13,8 +13,13 @@ from maxentdp.config import Config, make_config
 from maxentdp.errors import ConfigError
 
 SIX = ["HalfCheetah-v5", "Swimmer-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5"]
-UCB = {"ucb-0.01-n5": (0.01, 5), "ucb-0.1-n5": (0.1, 5), "ucb-0.2-n5": (0.2, 5), "ucb-0.4-n5": (0.4, 5),
-       "ucb-0.1-n10": (0.1, 10)}
+UCB = {
+    "ucb-0.01-n5": (0.01, 5),
+    "ucb-0.1-n5": (0.1, 5),
+    "ucb-0.2-n5": (0.2, 5),
+    "ucb-0.4-n5": (0.4, 5),
+    "ucb-0.1-n10": (0.1, 10),
+}
 
 
 def test_seed_table1_is_the_seed_grid():
@@ -51,8 +56,11 @@ def test_sac_baseline_and_every_shipped_file_loads():
 def test_overrides_and_only():
     exp = experiments.load("seed-table1", seeds=[7], steps=3000, preset="fast", only=["Swimmer-v5/ucb-*", "Ant-v5"])
     assert {(t.env, t.variant) for t in exp.trials} == (
-        {("Swimmer-v5", v) for v in UCB} | {("Ant-v5", v) for v in ("vanilla", "rnd", "auto-alpha")})
-    assert {(t.seed, t.config.steps, t.config.preset, t.config.batch_size) for t in exp.trials} == {(7, 3000, "fast", 128)}
+        {("Swimmer-v5", v) for v in UCB} | {("Ant-v5", v) for v in ("vanilla", "rnd", "auto-alpha")}
+    )
+    assert {(t.seed, t.config.steps, t.config.preset, t.config.batch_size) for t in exp.trials} == {
+        (7, 3000, "fast", 128)
+    }
     with pytest.raises(ConfigError, match="matches none"):
         experiments.load("quick", only=["Nope-v0"])
 
@@ -91,16 +99,19 @@ def test_config_file_reproduces_the_config(tmp_path):
     assert train_config("--config", str(run)) == t.config
 
 
-@pytest.mark.parametrize("text, msg", [
-    ("{not json", "not valid JSON"),
-    ("[1, 2]", "JSON list, not an object"),
-    ('{"stepz": 100}', "'stepz' is not a `maxentdp train` option (did you mean 'steps'?)"),
-    ('{"steps": "100"}', "'steps' is \"100\", but it must be an integer"),
-    ('{"rnd": 1}', "'rnd' is 1, but it must be true or false"),
-    ('{"actor_hidden": [64, "x"]}', "must be a list of integers"),
-    ('{"temperature": true}', "must be a number"),
-    (None, "cannot be read"),
-])
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        ("{not json", "not valid JSON"),
+        ("[1, 2]", "JSON list, not an object"),
+        ('{"stepz": 100}', "'stepz' is not a `maxentdp train` option (did you mean 'steps'?)"),
+        ('{"steps": "100"}', "'steps' is \"100\", but it must be an integer"),
+        ('{"rnd": 1}', "'rnd' is 1, but it must be true or false"),
+        ('{"actor_hidden": [64, "x"]}', "must be a list of integers"),
+        ('{"temperature": true}', "must be a number"),
+        (None, "cannot be read"),
+    ],
+)
 def test_bad_config_file_is_one_paragraph(tmp_path, capsys, monkeypatch, text, msg):
     monkeypatch.chdir(tmp_path)
     f = tmp_path / "c.json"
@@ -151,17 +162,20 @@ envs = ["Pendulum-v1"]
 """
 
 
-@pytest.mark.parametrize("text, msg", [
-    (GOOD.replace("rnd = true", "rnd_coeff = 1.0"), "did you mean 'rnd_coef'"),
-    (GOOD.replace("rnd = true", "env = 'Ant-v5'"), "set by the grid"),
-    (GOOD + 'variants = ["c"]\n', "variant 'c'"),
-    (GOOD.replace("seeds = [0, 1]", "seeds = [0, 0]"), "distinct"),
-    (GOOD.replace("rnd = true", "critics = 0"), "critics"),
-    (GOOD.replace("rnd = true", "rnd = "), "not valid TOML"),
-    (GOOD.replace("steps = 100", "stepz = 100"), "unknown top-level"),
-    (GOOD.replace('envs = ["Pendulum-v1"]', ""), "envs"),
-    (GOOD.replace("[variants.a]", '[variants."a b"]'), "directory"),
-])
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        (GOOD.replace("rnd = true", "rnd_coeff = 1.0"), "did you mean 'rnd_coef'"),
+        (GOOD.replace("rnd = true", "env = 'Ant-v5'"), "set by the grid"),
+        (GOOD + 'variants = ["c"]\n', "variant 'c'"),
+        (GOOD.replace("seeds = [0, 1]", "seeds = [0, 0]"), "distinct"),
+        (GOOD.replace("rnd = true", "critics = 0"), "critics"),
+        (GOOD.replace("rnd = true", "rnd = "), "not valid TOML"),
+        (GOOD.replace("steps = 100", "stepz = 100"), "unknown top-level"),
+        (GOOD.replace('envs = ["Pendulum-v1"]', ""), "envs"),
+        (GOOD.replace("[variants.a]", '[variants."a b"]'), "directory"),
+    ],
+)
 def test_bad_experiment_files_fail_with_one_paragraph(tmp_path, text, msg):
     with pytest.raises(ConfigError, match=msg) as e:
         experiments.load(write(tmp_path, text))
@@ -170,8 +184,12 @@ def test_bad_experiment_files_fail_with_one_paragraph(tmp_path, text, msg):
 
 def test_user_file_and_unknown_names(tmp_path):
     exp = experiments.load(write(tmp_path, GOOD))
-    assert [t.key for t in exp.trials] == ["Pendulum-v1/a/seed0", "Pendulum-v1/a/seed1", "Pendulum-v1/b/seed0",
-                                          "Pendulum-v1/b/seed1"]
+    assert [t.key for t in exp.trials] == [
+        "Pendulum-v1/a/seed0",
+        "Pendulum-v1/a/seed1",
+        "Pendulum-v1/b/seed0",
+        "Pendulum-v1/b/seed1",
+    ]
     with pytest.raises(ConfigError, match="Did you mean 'quick'"):
         experiments.load("quik")
     with pytest.raises(ConfigError, match="does not exist"):
@@ -193,9 +211,9 @@ envs = ["Pendulum-v1"]
 """
     exp = experiments.load(write(tmp_path, text))
     groups = {t.variant: t.config.wandb_group for t in exp.trials}
-    assert groups == {"a": "exp", "b": "own"}   # the file's name, unless a group is given
+    assert groups == {"a": "exp", "b": "own"}  # the file's name, unless a group is given
     f = tmp_path / "trial.json"
-    for t in exp.trials:   # and each trial's configuration file passes it on to `maxentdp train`
+    for t in exp.trials:  # and each trial's configuration file passes it on to `maxentdp train`
         experiments.write_config_file(t.config, f)
         cfg = train_config("--config", str(f))
         assert cfg.wandb is True and cfg.wandb_project == "mine" and cfg.wandb_group == groups[t.variant]

@@ -20,9 +20,30 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_fidelity_runs_on_a_checkpoint(tmp_path):
     run = tmp_path / "run"
     shutil.copytree(ROOT / "tests" / "fixtures" / "run_v1", run)
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "fidelity.py"), "--run-dir", str(run), "--states", "4",
-           "--recent", "60", "--reps", "2", "--ref-N", "4", "--ref-T", "8", "--ref-K", "64", "--qne-draws", "2",
-           "--qne-reps", "2", "--no-cost", "--json"]
+    cmd = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "fidelity.py"),
+        "--run-dir",
+        str(run),
+        "--states",
+        "4",
+        "--recent",
+        "60",
+        "--reps",
+        "2",
+        "--ref-N",
+        "4",
+        "--ref-T",
+        "8",
+        "--ref-K",
+        "64",
+        "--qne-draws",
+        "2",
+        "--qne-reps",
+        "2",
+        "--no-cost",
+        "--json",
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])

@@ -47,13 +47,13 @@ def import_graph(src: Path, parents: bool = False) -> dict:
 
 def find_cycle(graph: dict):
     """One import cycle as a list of modules [m, ..., m], or None."""
-    state = {}   # 1: on the current path, 2: done
+    state = {}  # 1: on the current path, 2: done
 
     def visit(m, path):
         state[m] = 1
         for d in sorted(graph[m]):
             if state.get(d) == 1:
-                return path[path.index(d):] + [d]
+                return path[path.index(d) :] + [d]
             if d not in state and (cycle := visit(d, path + [d])):
                 return cycle
         state[m] = 2
@@ -103,7 +103,9 @@ def test_the_check_finds_a_cycle_closed_inside_a_function(tmp_path):
 
 
 def test_the_configuration_and_the_registry_import_no_jax():
-    code = ("import sys, maxentdp.config, maxentdp.policies as p; "
-            "assert not any(m == 'jax' or m.startswith('jax.') for m in sys.modules), 'jax imported'; "
-            "assert maxentdp.config.Config.__dataclass_fields__['algo'].metadata['choices'] == tuple(p.POLICIES)")
+    code = (
+        "import sys, maxentdp.config, maxentdp.policies as p; "
+        "assert not any(m == 'jax' or m.startswith('jax.') for m in sys.modules), 'jax imported'; "
+        "assert maxentdp.config.Config.__dataclass_fields__['algo'].metadata['choices'] == tuple(p.POLICIES)"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -24,7 +24,8 @@ def test_fast_preset_learns_pendulum(tmp_path):
 # at 4-5k steps and 1000, 1000, 1000 at 20k steps (seed 2 was still at 395 at 15k).
 @pytest.mark.slow
 def test_sac_baseline_learns_inverted_pendulum(tmp_path):
-    cfg = make_config("fast", env="InvertedPendulum-v5", algo="sac", steps=20000, eval_every=5000, seed=0,
-                      updates_per_step=1)
+    cfg = make_config(
+        "fast", env="InvertedPendulum-v5", algo="sac", steps=20000, eval_every=5000, seed=0, updates_per_step=1
+    )
     s = train(cfg, tmp_path / "run", progress=False, quiet=True)
     assert s["last_eval_return"] >= 900, s

@@ -9,7 +9,6 @@ import pytest
 from maxentdp import checkpoint as ckpt
 from maxentdp.errors import ConfigError
 from maxentdp.trainer import resume, train
-
 from test_train import cfg
 
 # all three extensions on, so that every part of the state goes through the vmapped update
@@ -22,14 +21,15 @@ def rows(run_dir):
 
 def assert_rows_close(a, b, rtol=1e-3, atol=1e-4):
     assert [r["step"] for r in a] == [r["step"] for r in b]
-    assert list(a[0]) == list(b[0])                       # the same columns
+    assert list(a[0]) == list(b[0])  # the same columns
     for ra, rb in zip(a, b):
         for k in ra:
             if ra[k] == "" or rb[k] == "":
                 assert ra[k] == rb[k], (ra["step"], k)
             else:
-                np.testing.assert_allclose(float(ra[k]), float(rb[k]), rtol=rtol, atol=atol,
-                                           err_msg=f"step {ra['step']} {k}")
+                np.testing.assert_allclose(
+                    float(ra[k]), float(rb[k]), rtol=rtol, atol=atol, err_msg=f"step {ra['step']} {k}"
+                )
 
 
 def test_seeds_match_separate_runs_and_resume(tmp_path):

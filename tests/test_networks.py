@@ -20,7 +20,7 @@ def test_bounded_exp_against_float64_and_its_derivative():
     x = jnp.linspace(-80.0, 20.0, 400001)
     exact = np.exp(np.asarray(x, np.float64))
     rel = np.abs(np.asarray(nets.exp_bounded(x), np.float64) - exact) / exact
-    assert rel.max() < 5e-7, rel.max()                   # float32 eps is 1.2e-7; jnp.exp reaches ~8e-8 here
+    assert rel.max() < 5e-7, rel.max()  # float32 eps is 1.2e-7; jnp.exp reaches ~8e-8 here
     np.testing.assert_allclose(jax.vmap(jax.grad(nets.exp_bounded))(x), nets.exp_bounded(x), rtol=0)
 
 
@@ -61,8 +61,10 @@ def test_critic_ensemble_factored_equals_reference_and_members_differ():
     assert ref.shape == (5, 8, 10)
     np.testing.assert_allclose(fast, ref, rtol=1e-5, atol=1e-5)
     # The members one after the other (the CPU layout): the same numbers as the vmapped members.
-    np.testing.assert_array_equal(jax.jit(nets.critic_head, static_argnums=3)(p, h, act, True),
-                                  jax.jit(nets.critic_head, static_argnums=3)(p, h, act, False))
+    np.testing.assert_array_equal(
+        jax.jit(nets.critic_head, static_argnums=3)(p, h, act, True),
+        jax.jit(nets.critic_head, static_argnums=3)(p, h, act, False),
+    )
     np.testing.assert_allclose(nets.critic_apply_factored(p, obs, act[:, 0]), ref[:, :, 0], rtol=1e-5, atol=1e-5)
     assert float(jnp.std(ref, axis=0).mean()) > 1e-3  # independently initialised members
 

@@ -8,17 +8,33 @@ import time
 
 import pytest
 
-from maxentdp import checkpoint as ckpt
-
 from conftest import TINY_ARGS
+from maxentdp import checkpoint as ckpt
 
 ARGS = [a for a in TINY_ARGS]
 
 
 def start(rd, steps, *extra):
-    return subprocess.Popen([sys.executable, "-m", "maxentdp.cli", "train", "--env", "InvertedPendulum-v5",
-                             "--steps", str(steps), "--run-dir", str(rd), *ARGS, *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "maxentdp.cli",
+            "train",
+            "--env",
+            "InvertedPendulum-v5",
+            "--steps",
+            str(steps),
+            "--run-dir",
+            str(rd),
+            *ARGS,
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=os.environ.copy(),
+    )
 
 
 def wait_for_step(rd, step, proc, timeout=120):
@@ -39,11 +55,17 @@ def final_bytes(rd):
     return (ckpt.list_checkpoints(rd / "checkpoints")[-1] / "agent.msgpack").read_bytes()
 
 
-@pytest.mark.parametrize("sig,extra", [(signal.SIGKILL, ()), (signal.SIGTERM, ()), (signal.SIGINT, ()),
-                                       (signal.SIGKILL, ("--rnd", "--auto-alpha", "--critics", "3",
-                                                         "--ucb-coef", "0.2"))],
-                         ids=["kill", "term", "int", "kill-rnd-autoalpha-ucb"])
-@pytest.mark.slow   # two real training processes and a resume per case (signals need a real process)
+@pytest.mark.parametrize(
+    "sig,extra",
+    [
+        (signal.SIGKILL, ()),
+        (signal.SIGTERM, ()),
+        (signal.SIGINT, ()),
+        (signal.SIGKILL, ("--rnd", "--auto-alpha", "--critics", "3", "--ucb-coef", "0.2")),
+    ],
+    ids=["kill", "term", "int", "kill-rnd-autoalpha-ucb"],
+)
+@pytest.mark.slow  # two real training processes and a resume per case (signals need a real process)
 def test_killed_or_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, sig, extra):
     ref = tmp_path / "ref"
     p = start(ref, 400, *extra)
@@ -57,8 +79,13 @@ def test_killed_or_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, sig
         assert rc == 130, p.stderr.read()
         assert "a checkpoint was written" in p.stderr.read()
         assert ckpt.list_checkpoints(rd / "checkpoints")[-1].name != "step_000000200"
-    r = subprocess.run([sys.executable, "-m", "maxentdp.cli", "train", "--resume", str(rd), "--no-progress"],
-                       capture_output=True, text=True, env=os.environ.copy(), timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "maxentdp.cli", "train", "--resume", str(rd), "--no-progress"],
+        capture_output=True,
+        text=True,
+        env=os.environ.copy(),
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert final_bytes(ref) == final_bytes(rd)
     lines = (rd / "metrics.csv").read_text().splitlines()
@@ -68,6 +95,7 @@ def test_killed_or_stopped_run_resumes_to_the_uninterrupted_result(tmp_path, sig
 
 def test_corrupted_latest_checkpoint_falls_back_with_a_warning(tmp_path, capsys):
     from maxentdp.cli import main
+
     rd = tmp_path / "run"
     assert main(["train", "--env", "InvertedPendulum-v5", "--steps", "200", "--run-dir", str(rd), *ARGS]) == 0
     latest = ckpt.list_checkpoints(rd / "checkpoints")[-1]
@@ -86,18 +114,31 @@ def test_corrupted_latest_checkpoint_falls_back_with_a_warning(tmp_path, capsys)
 import errno  # noqa: E402
 import json  # noqa: E402
 
+import broken_envs  # noqa: E402,F401  (registers the broken environments)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import broken_envs  # noqa: E402,F401  (registers the broken environments)
 from maxentdp.config import make_config  # noqa: E402
 from maxentdp.errors import CheckpointError, NonFiniteError  # noqa: E402
 from maxentdp.trainer import resume, train  # noqa: E402
 
-TINY = dict(actor_hidden=(32, 32), time_hidden=(16, 16), fourier_features=8, critic_hidden=(32, 32),
-            batch_size=16, qne_candidates=8, logprob_samples=3, logprob_steps=4, diffusion_steps=5,
-            start_steps=50, eval_every=100, eval_episodes=0, log_every=50, checkpoint_every=50)
+TINY = dict(
+    actor_hidden=(32, 32),
+    time_hidden=(16, 16),
+    fourier_features=8,
+    critic_hidden=(32, 32),
+    batch_size=16,
+    qne_candidates=8,
+    logprob_samples=3,
+    logprob_steps=4,
+    diffusion_steps=5,
+    start_steps=50,
+    eval_every=100,
+    eval_episodes=0,
+    log_every=50,
+    checkpoint_every=50,
+)
 
 
 def cfg(env, **kw):
@@ -106,14 +147,16 @@ def cfg(env, **kw):
 
 def assert_checkpoints_finite(rd):
     from maxentdp.learner import Learner
+
     ag = Learner(cfg("Good-v0"), 3, 2)
     for path in ckpt.list_checkpoints(rd / "checkpoints"):
         _, st, _ = ckpt._load_one(path, ag.init(jax.random.PRNGKey(0)), with_host=False)
         assert bool(ag.all_finite(st)), path
 
 
-@pytest.mark.parametrize("env,what", [("NaNReward-v0", "non-finite reward at step 130"),
-                                      ("NaNObs-v0", "non-finite observation at step 3")])
+@pytest.mark.parametrize(
+    "env,what", [("NaNReward-v0", "non-finite reward at step 130"), ("NaNObs-v0", "non-finite observation at step 3")]
+)
 def test_non_finite_environment_output_stops_the_run(tmp_path, env, what):
     with pytest.raises(NonFiniteError, match=what):
         train(cfg(env, start_steps=20), tmp_path / "r", progress=False, quiet=True)
@@ -128,7 +171,7 @@ def test_overflowing_loss_stops_within_one_update_and_no_bad_checkpoint(tmp_path
     msg = str(e.value)
     assert "train/critic_loss" in msg or "critic" in msg, msg
     step = int(msg.split("update of step ")[1].split(":")[0])
-    assert 130 <= step <= 132, msg              # the first update that saw the reward, plus one
+    assert 130 <= step <= 132, msg  # the first update that saw the reward, plus one
     assert [p.name for p in ckpt.list_checkpoints(rd / "checkpoints")] == ["step_000000050", "step_000000100"]
     assert_checkpoints_finite(rd)
 
@@ -136,6 +179,7 @@ def test_overflowing_loss_stops_within_one_update_and_no_bad_checkpoint(tmp_path
 def test_nonfinite_report_names_the_ensemble_member():
     from maxentdp.learner import Learner
     from maxentdp.trainer import _nonfinite_report
+
     ag = Learner(cfg("Good-v0", critics=3), 3, 2)
     st = ag.init(jax.random.PRNGKey(0))
     crit = jax.tree_util.tree_map(lambda x: x, st.critic)
@@ -144,9 +188,14 @@ def test_nonfinite_report_names_the_ensemble_member():
     assert "train/actor_loss" in rep and "critic" in rep and "member(s) [2]" in rep
 
 
-@pytest.mark.parametrize("err,text", [(errno.ENOSPC, "No space left on device"),
-                                      (errno.EROFS, "Read-only file system"),
-                                      (errno.EACCES, "Permission denied")])
+@pytest.mark.parametrize(
+    "err,text",
+    [
+        (errno.ENOSPC, "No space left on device"),
+        (errno.EROFS, "Read-only file system"),
+        (errno.EACCES, "Permission denied"),
+    ],
+)
 def test_unwritable_checkpoint_stops_with_a_clear_error(tmp_path, monkeypatch, err, text):
     # (the suite may run as root, which ignores permission bits, so the OS error is injected)
     rd = tmp_path / "r"
@@ -155,7 +204,7 @@ def test_unwritable_checkpoint_stops_with_a_clear_error(tmp_path, monkeypatch, e
 
     def failing(path, data):
         calls["n"] += 1
-        if calls["n"] > 3:   # the first checkpoint (3 files) succeeds, then writing fails
+        if calls["n"] > 3:  # the first checkpoint (3 files) succeeds, then writing fails
             raise OSError(err, text)
         real(path, data)
 
@@ -176,7 +225,7 @@ def test_a_crash_mid_save_leaves_the_previous_checkpoint_usable(tmp_path):
     assert ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000100"
     resume(rd, overrides={"steps": 150}, progress=False, quiet=True)
     assert ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000150"
-    assert not tmp.exists()      # what a crash left is removed by the next writer (it holds the lock)
+    assert not tmp.exists()  # what a crash left is removed by the next writer (it holds the lock)
 
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "run_v1")
@@ -187,6 +236,7 @@ def test_committed_format_1_checkpoint_still_loads(tmp_path):
 
     from maxentdp.learner import Learner
     from maxentdp.trainer import evaluate_run, read_run_config
+
     r = evaluate_run(FIXTURE, episodes=1)
     assert r["step"] == 60 and np.isfinite(r["return_mean"])
     old = ckpt.list_checkpoints(os.path.join(FIXTURE, "checkpoints"))[-1]
@@ -199,7 +249,7 @@ def test_committed_format_1_checkpoint_still_loads(tmp_path):
     new = ckpt.list_checkpoints(rd / "checkpoints")[-1]
     now = ckpt.read_meta(new)
     assert now["format_version"] == ckpt.FORMAT_VERSION and now["step"] == 60
-    assert set(meta) <= set(now) and set(meta["host"]) <= set(now["host"])   # what format 1 holds is still written
+    assert set(meta) <= set(now) and set(meta["host"]) <= set(now["host"])  # what format 1 holds is still written
     with np.load(old / "host.npz") as zo, np.load(new / "host.npz", allow_pickle=False) as zn:
         assert set(zo.files) <= set(zn.files)
         assert all(zo[k].dtype == zn[k].dtype and zo[k].shape == zn[k].shape for k in zo.files)
@@ -214,6 +264,7 @@ def test_committed_format_1_checkpoint_still_loads(tmp_path):
 
 def test_a_newer_checkpoint_format_is_refused_clearly(tmp_path):
     import shutil
+
     rd = tmp_path / "run"
     shutil.copytree(FIXTURE, rd)
     latest = ckpt.list_checkpoints(rd / "checkpoints")[-1]
@@ -222,6 +273,7 @@ def test_a_newer_checkpoint_format_is_refused_clearly(tmp_path):
     (latest / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="format version 99.*Upgrade maxentdp"):
         from maxentdp.trainer import evaluate_run
+
         evaluate_run(rd, episodes=1)
 
 
@@ -232,20 +284,23 @@ def test_checkpoints_hold_no_pickles():
 
 
 # (env, exit status, this project's message, Gymnasium's checker: "ok", "FAIL" or None = not reached)
-BROKEN = [("Good-v0", 0, "ready for maxentdp train", "ok"),
-          ("ResetNoInfo-v0", 2, "(observation, info dict)", "FAIL"),
-          ("OldStepApi-v0", 2, "Split the old `done`", "FAIL"),
-          ("Unseeded-v0", 2, "does not seed its randomness", "FAIL"),
-          ("WrongShape-v0", 2, "declares (3,)", "ok"),       # Gymnasium only warns; the extra check fails
-          ("WrongDtype-v0", 2, "dtype int64", "FAIL"),
-          ("NaNObs-v0", 2, "contains NaN or inf", "ok"),      # finiteness is an extra check
-          ("CartPole-v1", 2, "Discrete action space", None),
-          ("ImageObs-v0", 2, "flat (1-D) Box", None)]
+BROKEN = [
+    ("Good-v0", 0, "ready for maxentdp train", "ok"),
+    ("ResetNoInfo-v0", 2, "(observation, info dict)", "FAIL"),
+    ("OldStepApi-v0", 2, "Split the old `done`", "FAIL"),
+    ("Unseeded-v0", 2, "does not seed its randomness", "FAIL"),
+    ("WrongShape-v0", 2, "declares (3,)", "ok"),  # Gymnasium only warns; the extra check fails
+    ("WrongDtype-v0", 2, "dtype int64", "FAIL"),
+    ("NaNObs-v0", 2, "contains NaN or inf", "ok"),  # finiteness is an extra check
+    ("CartPole-v1", 2, "Discrete action space", None),
+    ("ImageObs-v0", 2, "flat (1-D) Box", None),
+]
 
 
 @pytest.mark.parametrize("env,rc,msg,gym_verdict", BROKEN, ids=[b[0] for b in BROKEN])
 def test_check_env_gives_each_broken_env_its_message(env, rc, msg, gym_verdict, capsys):
     from maxentdp.cli import main
+
     assert main(["check-env", f"broken_envs:{env}" if env != "CartPole-v1" else env, "--steps", "60"]) == rc
     out, err = capsys.readouterr()
     assert msg in out, out
@@ -256,26 +311,30 @@ def test_check_env_gives_each_broken_env_its_message(env, rc, msg, gym_verdict, 
     else:
         assert len(gym_lines) == 1 and gym_lines[0].startswith(f"[{gym_verdict}]"), out
     if env == "WrongShape-v0":
-        assert "not within the observation space" in gym_lines[0]   # its warning is shown
+        assert "not within the observation space" in gym_lines[0]  # its warning is shown
 
 
 def test_check_env_agrees_with_gymnasium_on_a_mujoco_task():
-    from gymnasium.utils.env_checker import check_env as gym_check_env
     import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+
     gym_check_env(gym.make("InvertedPendulum-v5").unwrapped, skip_render_check=True)  # passes
     from maxentdp.envs import check_env
+
     results = check_env("InvertedPendulum-v5", steps=30)
     assert all(ok for _, ok, _ in results), results
     (msg,) = [m for name, _, m in results if name == "gymnasium check_env"]
-    assert msg.startswith("passed") and "symmetric and normalized" not in msg   # maxentdp rescales anyway
+    assert msg.startswith("passed") and "symmetric and normalized" not in msg  # maxentdp rescales anyway
 
 
 def test_tensorboard_continues_from_the_checkpoint_step(tmp_path):
     from conftest import tb_events
+
     rd = tmp_path / "r"
     train(cfg("InvertedPendulum-v5", steps=200), rd, progress=False, quiet=True)
     resume(rd, overrides={"steps": 300}, progress=False, quiet=True)
-    purges = [ev.step for ev in tb_events(rd)
-              if ev.HasField("session_log") and ev.session_log.status == ev.session_log.START]
+    purges = [
+        ev.step for ev in tb_events(rd) if ev.HasField("session_log") and ev.session_log.status == ev.session_log.START
+    ]
     # TensorBoard discards events at or after this step from the earlier files: steps continue at 201
     assert purges == [201]

@@ -38,7 +38,7 @@ def seed_number(env: str, variant: str) -> tuple:
     return v[0], (v[1] if len(v) > 1 else None)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def columns(cfg: Config) -> list:
     """The exact column layout `maxentdp train` writes for this configuration (the update's metric names
     are read off the learner, as `maxentdp train` does; the dimensions do not change them)."""
@@ -54,8 +54,13 @@ def make_run(root: Path, rel: str, evals, steps: int = None, trial: dict = None,
     cfg = Config(steps=steps, log_every=log_every, **kw)
     run = root / rel
     run.mkdir(parents=True)
-    info = {"config": cfg.to_dict(), "resolved": cfg.resolved().to_dict(), "package_version": "0.1.0",
-            "git_commit": None, "git_dirty": None}
+    info = {
+        "config": cfg.to_dict(),
+        "resolved": cfg.resolved().to_dict(),
+        "package_version": "0.1.0",
+        "git_commit": None,
+        "git_dirty": None,
+    }
     (run / "config.json").write_text(json.dumps(info, indent=1))
     if trial is not None:
         (run / "trial.json").write_text(json.dumps(trial))
@@ -67,8 +72,14 @@ def make_run(root: Path, rel: str, evals, steps: int = None, trial: dict = None,
         for t in range(log_every, max(ev) + 1, log_every):
             w.writerow({"step": t, **{c: repr(0.5 + t / 1000) for c in cols[1:-3]}})
             if t in ev:
-                w.writerow({"step": t, "eval/return_mean": repr(float(ev[t])), "eval/return_std": "1.0",
-                            "eval/length_mean": "1000.0"})
+                w.writerow(
+                    {
+                        "step": t,
+                        "eval/return_mean": repr(float(ev[t])),
+                        "eval/return_std": "1.0",
+                        "eval/length_mean": "1000.0",
+                    }
+                )
     return run
 
 
@@ -83,16 +94,35 @@ def tree(tmp_path_factory):
     for seed, final in enumerate([1, 2, 3, 4, 100]):
         make_run(root, f"t1/HalfCheetah-v5/vanilla/seed{seed}", evals_ending(final), env="HalfCheetah-v5", seed=seed)
     for seed in range(2):
-        make_run(root, f"t1/HalfCheetah-v5/auto-alpha+rnd/seed{seed}", evals_ending(10 + seed),
-                 env="HalfCheetah-v5", seed=seed, auto_alpha=True, rnd=True)
-        make_run(root, f"t1/Swimmer-v5/ucb/seed{seed}", evals_ending(40 + 2 * seed), env="Swimmer-v5", seed=seed,
-                 ucb_coef=0.1, critics=5)
+        make_run(
+            root,
+            f"t1/HalfCheetah-v5/auto-alpha+rnd/seed{seed}",
+            evals_ending(10 + seed),
+            env="HalfCheetah-v5",
+            seed=seed,
+            auto_alpha=True,
+            rnd=True,
+        )
+        make_run(
+            root,
+            f"t1/Swimmer-v5/ucb/seed{seed}",
+            evals_ending(40 + 2 * seed),
+            env="Swimmer-v5",
+            seed=seed,
+            ucb_coef=0.1,
+            critics=5,
+        )
         make_run(root, f"t1/Swimmer-v5/vanilla/seed{seed}", evals_ending(50 + seed), env="Swimmer-v5", seed=seed)
     # incomplete: configured for 400 steps, evaluated up to 300
     make_run(root, "t1/Swimmer-v5/rnd/seed0", evals_ending(70), steps=400, env="Swimmer-v5", rnd=True)
     # a custom task with a single seed and a sweep-given variant name
-    make_run(root, "other/Pendulum-v1/custom/seed0", evals_ending(-150.0), env="Pendulum-v1",
-             trial={"experiment": "other", "env": "Pendulum-v1", "variant": "my-variant", "seed": 0, "steps": 300})
+    make_run(
+        root,
+        "other/Pendulum-v1/custom/seed0",
+        evals_ending(-150.0),
+        env="Pendulum-v1",
+        trial={"experiment": "other", "env": "Pendulum-v1", "variant": "my-variant", "seed": 0, "steps": 300},
+    )
     bad = root / "broken/badjson"
     bad.mkdir(parents=True)
     (bad / "config.json").write_text("{not json")
@@ -118,13 +148,14 @@ def rows_by(res):
 def test_variant_names_and_labels():
     def name(**kw):
         return variant_name(Config(**kw).resolved().to_dict())
+
     assert name() == "vanilla"
     assert name(rnd=True) == "rnd"
     assert name(auto_alpha=True) == "auto-alpha"
     assert name(auto_alpha=True, rnd=True) == "auto-alpha+rnd"
     assert name(ucb_coef=0.01, critics=5) == "ucb-0.01-n5"
     assert name(ucb_coef=0.1, critics=10) == "ucb-0.1-n10"
-    assert name(algo="sac") == "sac-vanilla"        # SAC always learns alpha: not repeated in the name
+    assert name(algo="sac") == "sac-vanilla"  # SAC always learns alpha: not repeated in the name
     assert name(algo="sac", rnd=True) == "sac-rnd"
     assert variant_label("vanilla") == "Vanilla"
     assert variant_label("auto-alpha+rnd") == "Auto-alpha + RND"
@@ -143,18 +174,18 @@ def test_collect_runs_finds_every_run_and_the_reasons(tree):
     assert "config.json" in skip["broken/badjson"] and "metrics.csv" in skip["broken/nometrics"]
     assert "evaluation" in skip["broken/noevals"]
     custom = next(r for r in runs if r.env == "Pendulum-v1")
-    assert custom.variant == "my-variant" and custom.experiment == "other"   # trial.json wins
+    assert custom.variant == "my-variant" and custom.experiment == "other"  # trial.json wins
 
 
 def test_table_numbers(report):
     _, res = report
     rows = rows_by(res)
-    finals = np.array([1, 2, 3, 4, 100.0])   # the last evaluations of the tree's five HalfCheetah vanilla seeds
+    finals = np.array([1, 2, 3, 4, 100.0])  # the last evaluations of the tree's five HalfCheetah vanilla seeds
     r = rows[("HalfCheetah-v5", "vanilla")]
     assert r["n"] == 5 and r["label"] == "Vanilla" and r["finals"] == list(finals)
     assert r["mean"] == pytest.approx(sum(finals) / 5)
     assert r["std"] == pytest.approx(math.sqrt(sum((x - 22.0) ** 2 for x in finals) / 4))
-    assert r["iqm"] == pytest.approx((2 + 3 + 4) / 3)   # 25% trimmed from each end of 5 values: the middle 3
+    assert r["iqm"] == pytest.approx((2 + 3 + 4) / 3)  # 25% trimmed from each end of 5 values: the middle 3
     assert r["iqm"] == pytest.approx(trim_mean(finals, 0.25))
     assert r["iqm_lo"] <= 3.0 <= r["iqm_hi"] and r["iqm_lo"] >= 1 and r["iqm_hi"] <= 100
     # these runs are configured for 300 steps, not the seed's 1e6: its numbers are not shown beside them
@@ -165,13 +196,18 @@ def test_table_numbers(report):
     assert r["mean"] == pytest.approx(10.5) and math.isnan(r["seed_mean"])
     r = rows[("Swimmer-v5", "ucb-0.1-n5")]
     assert r["mean"] == pytest.approx(41.0) and math.isnan(r["seed_mean"]) and math.isnan(r["diff"])
-    r = rows[("Pendulum-v1", "my-variant")]   # one seed, unknown to the seed report
+    r = rows[("Pendulum-v1", "my-variant")]  # one seed, unknown to the seed report
     assert r["n"] == 1 and r["mean"] == pytest.approx(-150.0)
     assert math.isnan(r["std"]) and math.isnan(r["iqm_lo"]) and math.isnan(r["seed_mean"]) and math.isnan(r["diff"])
     # the seed report's order of tasks and variants, then the others
     assert [(r["task"], r["variant"]) for r in res["rows"]] == [
-        ("HalfCheetah-v5", "vanilla"), ("HalfCheetah-v5", "auto-alpha+rnd"), ("Swimmer-v5", "vanilla"),
-        ("Swimmer-v5", "rnd"), ("Swimmer-v5", "ucb-0.1-n5"), ("Pendulum-v1", "my-variant")]
+        ("HalfCheetah-v5", "vanilla"),
+        ("HalfCheetah-v5", "auto-alpha+rnd"),
+        ("Swimmer-v5", "vanilla"),
+        ("Swimmer-v5", "rnd"),
+        ("Swimmer-v5", "ucb-0.1-n5"),
+        ("Pendulum-v1", "my-variant"),
+    ]
     assert res["runs"] == 13 and res["found"] == 16
 
 
@@ -189,8 +225,13 @@ def test_incomplete_and_skipped_are_reported(report):
 
 
 def test_final_evals_averages_the_last_k(tmp_path):
-    make_run(tmp_path / "runs", "a", [(100, 10.0), (200, 20.0), (300, 60.0)], env="Hopper-v5",
-             steps=PAPER["seed_table1"]["steps"])
+    make_run(
+        tmp_path / "runs",
+        "a",
+        [(100, 10.0), (200, 20.0), (300, 60.0)],
+        env="Hopper-v5",
+        steps=PAPER["seed_table1"]["steps"],
+    )
     seed_mean, seed_std = seed_number("Hopper", "vanilla")
     for k, want in [(1, 60.0), (2, (20 + 60) / 2), (5, (10 + 20 + 60) / 3)]:
         res = build_report(tmp_path / "runs", tmp_path / f"out{k}", final_evals=k, n_bootstrap=100, figures=False)
@@ -206,16 +247,21 @@ def test_seed_numbers_come_from_the_data_file(tmp_path):
     """Every seed number the data file holds is printed beside 1e6-step runs of its task and variant; a UCB row
     has no std. config's temperatures are the same file's; the file ships in the wheel (package data)."""
     from maxentdp.config import PAPER_TEMPERATURES, paper_temperature
+
     steps = PAPER["seed_table1"]["steps"]
     tasks = {k: v for k, v in PAPER["seed_table1"].items() if isinstance(v, dict)}
     assert set(tasks) == {"HalfCheetah", "Swimmer", "Hopper", "Walker2d", "Ant", "Humanoid"}
-    opts = {"vanilla": {}, "rnd": dict(rnd=True), "auto-alpha": dict(auto_alpha=True),
-            "auto-alpha+rnd": dict(auto_alpha=True, rnd=True)}
+    opts = {
+        "vanilla": {},
+        "rnd": dict(rnd=True),
+        "auto-alpha": dict(auto_alpha=True),
+        "auto-alpha+rnd": dict(auto_alpha=True, rnd=True),
+    }
     runs = tmp_path / "runs"
     for task, row in tasks.items():
         for variant in row:
             kw = opts.get(variant)
-            if kw is None:   # ucb-<coef>-n<critics>
+            if kw is None:  # ucb-<coef>-n<critics>
                 _, coef, critics = variant.split("-")
                 kw = dict(ucb_coef=float(coef), critics=int(critics[1:]))
             make_run(runs, f"{task}/{variant}", [(100, 1.0)], steps=steps, env=f"{task}-v5", **kw)
@@ -243,6 +289,7 @@ def test_iqm_bootstrap_ci_against_the_exact_bootstrap_distribution():
 
     def quantile(q):
         return dist[int(q * (len(dist) - 1))]
+
     assert quantile(0.015) <= lo <= quantile(0.035) and quantile(0.965) <= hi <= quantile(0.985)
     assert lo < np.mean(sorted(x)[1:4]) < hi
     assert iqm_ci([5.0, 5.0, 5.0]) == (5.0, 5.0)
@@ -265,6 +312,7 @@ def test_csv_parses_back_to_the_same_numbers(report):
 
 def test_figures_and_report_md(report):
     import matplotlib.image as mpimg
+
     out, res = report
     for name in ("fig1_learning_curves", "fig2_ucb", "fig3_alpha_rnd"):
         png, pdf = out / f"{name}.png", out / f"{name}.pdf"
@@ -278,7 +326,7 @@ def test_figures_and_report_md(report):
     for name in ("fig1_learning_curves", "fig2_ucb", "fig3_alpha_rnd"):
         assert f"]({name}.png)" in md
     assert "| HalfCheetah-v5 | Vanilla | 5 | 22.0 (" in md
-    assert f"{seed_number('HalfCheetah', 'vanilla')[0]:.1f}" not in md   # a 300-step budget: no seed numbers
+    assert f"{seed_number('HalfCheetah', 'vanilla')[0]:.1f}" not in md  # a 300-step budget: no seed numbers
     assert "UCB λ=0.1, N=5" in md and "-v3" in md and "1e6" in md and "ddof = 1" in md
     assert (out / "table1.md").read_text() in md
 
@@ -295,7 +343,7 @@ def test_rerun_into_an_earlier_report_and_figure2_skipped(report, tmp_path):
     assert res["runs"] == 2 and [r["variant"] for r in res["rows"]] == ["vanilla"]
     assert not (mine / "fig2_ucb.png").exists() and not (mine / "fig2_ucb.pdf").exists()
     assert (mine / "fig1_learning_curves.png").stat().st_size > 0
-    assert (mine / "fig3_alpha_rnd.png").stat().st_size > 0   # both panels say there is no data
+    assert (mine / "fig3_alpha_rnd.png").stat().st_size > 0  # both panels say there is no data
     md = (mine / "report.md").read_text()
     assert "Figure 2 was not drawn" in md and "fig2_ucb.png" not in md
     assert (mine / "keep.txt").read_text() == "user file"

@@ -19,13 +19,22 @@ def test_equals_jax_random_on_the_classic_stream(shape):
     lo = -0.5 - jax.random.uniform(jax.random.PRNGKey(1), shape[:-1] + (1,))
     hi = lo + 2.0 * jax.random.uniform(jax.random.PRNGKey(2), shape[:-1] + (1,))
     with _classic(False):
-        ref = jax.jit(lambda k: (
-            jax.random.bits(k, shape), jax.random.uniform(k, shape, minval=-2.0, maxval=3.0),
-            jax.random.normal(k, shape),
-            jax.random.truncated_normal(k, jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape), shape)))(KEY)
-    got = jax.jit(lambda k: (rng.bits(k, shape), rng.uniform(k, shape, -2.0, 3.0), rng.normal(k, shape),
-                             rng.truncated_normal(k, jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape),
-                                                  shape)))(KEY)
+        ref = jax.jit(
+            lambda k: (
+                jax.random.bits(k, shape),
+                jax.random.uniform(k, shape, minval=-2.0, maxval=3.0),
+                jax.random.normal(k, shape),
+                jax.random.truncated_normal(k, jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape), shape),
+            )
+        )(KEY)
+    got = jax.jit(
+        lambda k: (
+            rng.bits(k, shape),
+            rng.uniform(k, shape, -2.0, 3.0),
+            rng.normal(k, shape),
+            rng.truncated_normal(k, jnp.broadcast_to(lo, shape), jnp.broadcast_to(hi, shape), shape),
+        )
+    )(KEY)
     for name, r, g in zip(["bits", "uniform", "normal", "truncated_normal"], ref, got):
         assert r.dtype == g.dtype and r.shape == g.shape, name
         np.testing.assert_array_equal(np.asarray(r), np.asarray(g), err_msg=name)

@@ -76,8 +76,12 @@ def test_local_sweep_killed_midway_resumes_retries_and_skips(tmp_path):
     base = runs / "tiny"
     van, rnd = base / "InvertedPendulum-v5" / "vanilla" / "seed0", base / "InvertedPendulum-v5" / "rnd" / "seed0"
     # 1. start the sweep and kill it (and its trials, like a lost machine) once a trial has a checkpoint
-    p = subprocess.Popen(sweep_cmd(exp, runs, "--parallel", "2", "--retries", "1"), start_new_session=True,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        sweep_cmd(exp, runs, "--parallel", "2", "--retries", "1"),
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 240
     while not (van / "checkpoints" / "step_000000100").exists() and time.time() < deadline:
         time.sleep(0.2)
@@ -86,13 +90,19 @@ def test_local_sweep_killed_midway_resumes_retries_and_skips(tmp_path):
     assert (van / "checkpoints" / "step_000000100").exists()
     assert not (van / "checkpoints" / "step_000000300").exists()
     # 2. rerun the same command: the killed trials resume, the crashing one is retried once, then reported
-    r = subprocess.run(sweep_cmd(exp, runs, "--parallel", "2", "--retries", "1", "--heartbeat", "0.5"),
-                       capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        sweep_cmd(exp, runs, "--parallel", "2", "--retries", "1", "--heartbeat", "0.5"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 1, r.stderr
     # progress: each start (new, resumed, retried) and a heartbeat line per running trial
     assert "start InvertedPendulum-v5/vanilla/seed0 (resume from step 100)" in r.stderr
-    assert "start broken_envs:Crashing-v0/vanilla/seed0 (new, attempt 2)" in r.stderr or \
-        "start broken_envs:Crashing-v0/vanilla/seed0 (resume" in r.stderr
+    assert (
+        "start broken_envs:Crashing-v0/vanilla/seed0 (new, attempt 2)" in r.stderr
+        or "start broken_envs:Crashing-v0/vanilla/seed0 (resume" in r.stderr
+    )
     assert "running InvertedPendulum-v5/" in r.stderr and "/300, last evaluation" in r.stderr
     assert "did not finish" in r.stderr and "broken_envs:Crashing-v0/vanilla/seed0" in r.stderr
     status = json.loads((base / "sweep.json").read_text())["trials"]
@@ -101,7 +111,7 @@ def test_local_sweep_killed_midway_resumes_retries_and_skips(tmp_path):
     assert status["InvertedPendulum-v5/vanilla/seed0"]["status"] == "done"
     assert "simulated crash" in open(crash["log"]).read()
     log = open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
-    assert "resumed from step 100" in log                     # not restarted from scratch
+    assert "resumed from step 100" in log  # not restarted from scratch
     # each new trial was started from its configuration file, which holds the trial's configuration
     conf = base / "configs" / "InvertedPendulum-v5.rnd.seed0.json"
     assert f"train --config {conf} --run-dir {rnd}" in open(status["InvertedPendulum-v5/rnd/seed0"]["log"]).read()
@@ -109,14 +119,15 @@ def test_local_sweep_killed_midway_resumes_retries_and_skips(tmp_path):
     assert json.loads(conf.read_text()) == saved and saved["rnd"] is True and saved["steps"] == 300
     for rd in (van, rnd):
         assert steps_logged(rd)[-1] == 300
-        logged = steps_logged(rd)                             # every step once, in order (eval rows repeat a step)
+        logged = steps_logged(rd)  # every step once, in order (eval rows repeat a step)
         assert logged == sorted(logged) and sorted(set(logged)) == list(range(50, 301, 50))
         assert json.loads((rd / "trial.json").read_text())["variant"] == rd.parent.name
-    assert "failed" in r.stdout and "done" in r.stdout       # the summary table
+    assert "failed" in r.stdout and "done" in r.stdout  # the summary table
     assert (base / "experiment.toml").read_text() == open(exp).read()
     # 3. without the broken task everything is done: nothing runs, exit 0
-    r = subprocess.run(sweep_cmd(exp, runs, "--only", "InvertedPendulum-v5"), capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run(
+        sweep_cmd(exp, runs, "--only", "InvertedPendulum-v5"), capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0, r.stderr
     assert "2 already done, 0 to run" in r.stderr and "done (skipped)" in r.stdout
 
@@ -138,8 +149,12 @@ def test_ray_sweep_stopped_midway_resumes(tmp_path):
     # 1. a Ray sweep stopped with SIGTERM once a trial has its first checkpoint: the running Ray tasks are
     #    cancelled, their trials checkpoint at the current step and stop, the sweep exits 130
     err = open(tmp_path / "sweep1.err", "w")
-    p = subprocess.Popen(sweep_cmd(exp, runs, "--backend", "ray", "--cpus-per-trial", "1"), start_new_session=True,
-                         stdout=subprocess.DEVNULL, stderr=err)
+    p = subprocess.Popen(
+        sweep_cmd(exp, runs, "--backend", "ray", "--cpus-per-trial", "1"),
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=err,
+    )
     deadline = time.time() + 300
     while not (van / "checkpoints" / "step_000000100").exists() and time.time() < deadline:
         time.sleep(0.2)
@@ -150,20 +165,25 @@ def test_ray_sweep_stopped_midway_resumes(tmp_path):
     stopped_at = reached_step(van)
     assert 100 <= stopped_at < steps
     # 2. rerun: the stopped trials resume from their checkpoints and finish
-    r = subprocess.run(sweep_cmd(exp, runs, "--backend", "ray", "--cpus-per-trial", "1"), capture_output=True,
-                       text=True, timeout=600)
+    r = subprocess.run(
+        sweep_cmd(exp, runs, "--backend", "ray", "--cpus-per-trial", "1"), capture_output=True, text=True, timeout=600
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     status = json.loads((runs / "tiny" / "sweep.json").read_text())["trials"]
-    assert {k: v["status"] for k, v in status.items()} == {"InvertedPendulum-v5/vanilla/seed0": "done",
-                                                           "InvertedPendulum-v5/rnd/seed0": "done"}
+    assert {k: v["status"] for k, v in status.items()} == {
+        "InvertedPendulum-v5/vanilla/seed0": "done",
+        "InvertedPendulum-v5/rnd/seed0": "done",
+    }
     log = open(status["InvertedPendulum-v5/vanilla/seed0"]["log"]).read()
     assert "stopped by signal" in log and f"resumed from step {stopped_at}" in log
     assert steps_logged(van)[-1] == steps
     # the report of this real sweep: one row per variant, the final evaluation of each run
     assert main(["report", str(runs), "--out", str(tmp_path / "report")]) == 0
     rows = list(csv.DictReader(open(tmp_path / "report" / "table1.csv")))
-    assert [(r["task"], r["variant"], r["n"]) for r in rows] == [("InvertedPendulum-v5", "vanilla", "1"),
-                                                                 ("InvertedPendulum-v5", "rnd", "1")]
+    assert [(r["task"], r["variant"], r["n"]) for r in rows] == [
+        ("InvertedPendulum-v5", "vanilla", "1"),
+        ("InvertedPendulum-v5", "rnd", "1"),
+    ]
     for r in rows:
         rd = runs / "tiny" / "InvertedPendulum-v5" / r["variant"] / "seed0"
         evals = [row["eval/return_mean"] for row in csv.DictReader(open(rd / "metrics.csv")) if row["eval/return_mean"]]
@@ -202,7 +222,7 @@ def test_list_show_and_dry_run(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 and all(" new " in ln and "maxentdp train" in ln for ln in lines)
     assert "--config" in lines[1] and "rnd=true" in lines[1] and "rnd=true" not in lines[0]
-    assert not (tmp_path / "r").exists()   # a dry run writes nothing (not even the configuration files)
+    assert not (tmp_path / "r").exists()  # a dry run writes nothing (not even the configuration files)
 
 
 def test_layout_and_commands(tmp_path):
@@ -213,14 +233,26 @@ def test_layout_and_commands(tmp_path):
     assert van.run_dir(exp_dir) == exp_dir / "InvertedPendulum-v5" / "vanilla" / "seed0"
     assert crash.run_dir(exp_dir) == exp_dir / "broken_envs_Crashing-v0" / "vanilla" / "seed0"
     conf = exp_dir / "configs" / "InvertedPendulum-v5.vanilla.seed0.json"
-    assert trial_command(van, exp_dir) == ["train", "--config", str(conf), "--run-dir", str(van.run_dir(exp_dir)),
-                                           "--overwrite", "--no-progress"]
+    assert trial_command(van, exp_dir) == [
+        "train",
+        "--config",
+        str(conf),
+        "--run-dir",
+        str(van.run_dir(exp_dir)),
+        "--overwrite",
+        "--no-progress",
+    ]
     group = group_command([van, dataclasses.replace(van, seed=1)], exp_dir)
-    assert group[:5] == ["train", "--config", str(exp_dir / "configs" / "InvertedPendulum-v5.vanilla.seeds.json"),
-                         "--seeds", "0,1"] and group[5:7] == ["--run-dir", str(van.run_dir(exp_dir).parent)]
+    assert group[:5] == [
+        "train",
+        "--config",
+        str(exp_dir / "configs" / "InvertedPendulum-v5.vanilla.seeds.json"),
+        "--seeds",
+        "0,1",
+    ] and group[5:7] == ["--run-dir", str(van.run_dir(exp_dir).parent)]
     log = rundir.trial_log(exp_dir, crash.env, "vanilla", 0)
     assert log == exp_dir / "logs" / "broken_envs_Crashing-v0.vanilla.seed0.log"
-    assert not exp_dir.exists()   # commands and names are computed, nothing is written
+    assert not exp_dir.exists()  # commands and names are computed, nothing is written
     # `maxentdp train` without --run-dir: runs/<env>-<timestamp>
     name = rundir.default_run_dir("InvertedPendulum-v5")
     assert name.parent == Path("runs") and re.fullmatch(r"InvertedPendulum-v5-\d{8}-\d{6}", name.name)

@@ -10,7 +10,6 @@ import pytest
 
 from maxentdp.errors import ConfigError
 from maxentdp.trainer import train
-
 from test_train import cfg
 
 wandb = pytest.importorskip("wandb")  # installed by the [test] extra; skipped only where it is absent
@@ -21,6 +20,7 @@ def wandb_records(path):
     header, 32 KiB blocks, records framed by crc32 (4 bytes), length (2) and type (1: full, 2: first,
     3: middle, 4: last))."""
     from wandb.proto import wandb_internal_pb2 as pb
+
     data = Path(path).read_bytes()
     assert data[:4] == b":W&B"
     pos, block, buf = 7, 32768, b""
@@ -29,11 +29,11 @@ def wandb_records(path):
         if left < 7:
             pos += left
             continue
-        _, n, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        _, n, kind = struct.unpack("<IHB", data[pos : pos + 7])
         pos += 7
         if kind == 0:
             break
-        buf = data[pos:pos + n] if kind in (1, 2) else buf + data[pos:pos + n]
+        buf = data[pos : pos + n] if kind in (1, 2) else buf + data[pos : pos + n]
         pos += n
         if kind in (1, 4):
             rec = pb.Record()
@@ -49,8 +49,12 @@ def offline_run(tmp_path_factory):
     mp.setenv("MUJOCO_GL", "egl")
     rd = tmp_path_factory.mktemp("wandb") / "ip"
     try:
-        train(cfg(steps=150, wandb=True, wandb_project="maxentdp-test", wandb_group="study", video_every=2), rd,
-              progress=False, quiet=True)
+        train(
+            cfg(steps=150, wandb=True, wandb_project="maxentdp-test", wandb_group="study", video_every=2),
+            rd,
+            progress=False,
+            quiet=True,
+        )
     finally:
         mp.undo()
     return rd
@@ -90,7 +94,7 @@ def test_offline_run_holds_the_config_and_every_metric(offline_run):
 
 
 def test_without_the_extra_it_says_how_to_install(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "wandb", None)   # `import wandb` now raises ImportError
+    monkeypatch.setitem(sys.modules, "wandb", None)  # `import wandb` now raises ImportError
     with pytest.raises(ConfigError, match=r"pip install 'maxentdp\[wandb\]'"):
         train(cfg(wandb=True), tmp_path / "run", progress=False, quiet=True)
     assert not (tmp_path / "run").exists()

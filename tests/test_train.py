@@ -3,22 +3,32 @@
 import csv
 import json
 
-import jax
 import numpy as np
 import pytest
-from flax import serialization
 
+from conftest import tb_events
 from maxentdp import checkpoint as ckpt
 from maxentdp.config import make_config
 from maxentdp.errors import RunDirError
 from maxentdp.trainer import resume, train
 
-from conftest import tb_events
-
-TINY = dict(actor_hidden=(32, 32), time_hidden=(16, 16), fourier_features=8, critic_hidden=(32, 32),
-            batch_size=16, qne_candidates=8, logprob_samples=3, logprob_steps=4, diffusion_steps=5,
-            start_steps=50, eval_every=100, eval_episodes=2, eval_candidates=3, log_every=50,
-            checkpoint_every=100)
+TINY = dict(
+    actor_hidden=(32, 32),
+    time_hidden=(16, 16),
+    fourier_features=8,
+    critic_hidden=(32, 32),
+    batch_size=16,
+    qne_candidates=8,
+    logprob_samples=3,
+    logprob_steps=4,
+    diffusion_steps=5,
+    start_steps=50,
+    eval_every=100,
+    eval_episodes=2,
+    eval_candidates=3,
+    log_every=50,
+    checkpoint_every=100,
+)
 
 
 def cfg(**kw):
@@ -31,22 +41,21 @@ def latest_agent_bytes(run_dir):
 
 def test_truncation_is_not_termination(tmp_path):
     import broken_envs  # noqa: F401  registers Truncating-v0
-    from maxentdp import envs
-    from maxentdp.replay import ReplayBuffer
+
     c = cfg(env="Truncating-v0", steps=120, eval_episodes=0)
     train(c, tmp_path / "run", progress=False, quiet=True)
     meta = json.loads((ckpt.list_checkpoints(tmp_path / "run" / "checkpoints")[-1] / "meta.json").read_text())
     with np.load(ckpt.list_checkpoints(tmp_path / "run" / "checkpoints")[-1] / "host.npz") as z:
-        obs, nobs, term, act = z["replay/obs"], z["replay/next_obs"], z["replay/terminated"], z["replay/action"]
+        obs, nobs, term, _act = z["replay/obs"], z["replay/next_obs"], z["replay/terminated"], z["replay/action"]
     # step 7 of an episode whose first action was positive terminated; step 5 of the others truncated.
     ends7 = nobs[:, 0] == 7
     truncated = np.zeros(len(obs), bool)
-    truncated[:-1] = (nobs[:-1, 0] == 5) & (obs[1:, 0] == 0)   # the next stored step starts a new episode
-    assert ends7.any() and truncated.sum() >= 3   # both kinds of ending, several times (~18 episodes)
+    truncated[:-1] = (nobs[:-1, 0] == 5) & (obs[1:, 0] == 0)  # the next stored step starts a new episode
+    assert ends7.any() and truncated.sum() >= 3  # both kinds of ending, several times (~18 episodes)
     assert np.all(term[ends7] == 1.0)
-    assert np.all(term[truncated] == 0.0)   # truncations bootstrap ...
-    assert np.all(term[~ends7] == 0.0)      # ... like every other non-terminal step
-    assert np.all(obs[1:][ends7[:-1], 0] == 0)   # after a termination the next episode starts afresh
+    assert np.all(term[truncated] == 0.0)  # truncations bootstrap ...
+    assert np.all(term[~ends7] == 0.0)  # ... like every other non-terminal step
+    assert np.all(obs[1:][ends7[:-1], 0] == 0)  # after a termination the next episode starts afresh
     # (the very last stored step may or may not have ended an episode: no next step to tell)
     assert meta["host"]["episodes"] - int(ends7.sum() + truncated.sum()) in (0, 1)
 
@@ -75,9 +84,9 @@ def test_run_dir_contents_and_metrics(tmp_path):
 
 
 def test_same_seed_same_run_different_seed_differs(tmp_path):
-    a = train(cfg(steps=200), tmp_path / "a", progress=False, quiet=True)
-    b = train(cfg(steps=200), tmp_path / "b", progress=False, quiet=True)
-    c = train(cfg(steps=200, seed=1), tmp_path / "c", progress=False, quiet=True)
+    train(cfg(steps=200), tmp_path / "a", progress=False, quiet=True)
+    train(cfg(steps=200), tmp_path / "b", progress=False, quiet=True)
+    train(cfg(steps=200, seed=1), tmp_path / "c", progress=False, quiet=True)
     assert (tmp_path / "a/metrics.csv").read_text() == (tmp_path / "b/metrics.csv").read_text()
     assert latest_agent_bytes(tmp_path / "a") == latest_agent_bytes(tmp_path / "b")
     assert latest_agent_bytes(tmp_path / "a") != latest_agent_bytes(tmp_path / "c")
@@ -85,7 +94,7 @@ def test_same_seed_same_run_different_seed_differs(tmp_path):
 
 @pytest.mark.parametrize("extra", [{}, {"rnd": True, "auto_alpha": True, "critics": 3, "ucb_coef": 0.5}])
 def test_resume_continues_exactly(tmp_path, extra):
-    full = train(cfg(**extra), tmp_path / "full", progress=False, quiet=True)
+    train(cfg(**extra), tmp_path / "full", progress=False, quiet=True)
     train(cfg(steps=200, **extra), tmp_path / "part", progress=False, quiet=True)
     resume(tmp_path / "part", overrides={"steps": 300}, progress=False, quiet=True)
     assert latest_agent_bytes(tmp_path / "full") == latest_agent_bytes(tmp_path / "part")
@@ -106,12 +115,16 @@ def tb_tags(run_dir):
 
 
 VARIANTS = {
-    "auto-alpha": ({"auto_alpha": True}, ["temperature/alpha", "temperature/alpha_loss", "temperature/alpha_ratio",
-                                          "train/entropy"]),
+    "auto-alpha": (
+        {"auto_alpha": True},
+        ["temperature/alpha", "temperature/alpha_loss", "temperature/alpha_ratio", "train/entropy"],
+    ),
     "rnd": ({"rnd": True}, ["explore/rnd_bonus", "explore/rnd_bonus_raw", "explore/rnd_loss"]),
     "ucb": ({"critics": 5, "ucb_coef": 0.1}, ["explore/ucb_bonus", "explore/q_std"]),
-    "all-three": ({"auto_alpha": True, "rnd": True, "critics": 5, "ucb_coef": 0.1},
-                  ["temperature/alpha_loss", "explore/rnd_bonus", "explore/ucb_bonus", "explore/q_std"]),
+    "all-three": (
+        {"auto_alpha": True, "rnd": True, "critics": 5, "ucb_coef": 0.1},
+        ["temperature/alpha_loss", "explore/rnd_bonus", "explore/ucb_bonus", "explore/q_std"],
+    ),
 }
 
 
@@ -131,7 +144,7 @@ def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
         assert float(trained[-1]["explore/ucb_bonus"]) > 0
     if "auto_alpha" in extra:
         alphas = {r["temperature/alpha"] for r in trained}
-        assert len(alphas) > 1                      # the temperature moves
+        assert len(alphas) > 1  # the temperature moves
     resume(rd, overrides={"steps": 300}, progress=False, quiet=True)
     rows = list(csv.DictReader(open(rd / "metrics.csv")))
     assert int(rows[-1]["step"]) == 300 and ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000300"
@@ -139,6 +152,7 @@ def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
 
 def test_resume_with_fewer_steps_than_done_is_refused(tmp_path):
     from maxentdp.errors import ConfigError
+
     train(cfg(steps=200), tmp_path / "r", progress=False, quiet=True)
     before = (tmp_path / "r/metrics.csv").read_text()
     with pytest.raises(ConfigError, match="below the step 200"):

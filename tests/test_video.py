@@ -12,7 +12,6 @@ from maxentdp import video
 from maxentdp.cli import main
 from maxentdp.errors import ConfigError, RenderError
 from maxentdp.trainer import evaluate_run, train
-
 from test_train import cfg
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # this machine and CI have Mesa's EGL; OSMesa is the fallback
@@ -20,13 +19,19 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # this machine and CI have Mesa's EGL
 
 def frames_of(path):
     import imageio.v2 as imageio
+
     with imageio.get_reader(path) as r:
         return [np.asarray(f) for f in r]
 
 
 def cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "maxentdp.cli", *args], capture_output=True, text=True,
-                          timeout=300, env={**os.environ, **(env or {})})
+    return subprocess.run(
+        [sys.executable, "-m", "maxentdp.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, **(env or {})},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +44,7 @@ def runs(tmp_path_factory):
 
 def test_train_records_evaluations_without_changing_the_run(runs):
     # evaluations at steps 100 and 150 (the last); --video-every 1 records the first episode of each
-    assert sorted(p.name for p in (runs / "with" / "videos").iterdir()) == ["step_000000100.mp4",
-                                                                            "step_000000150.mp4"]
+    assert sorted(p.name for p in (runs / "with" / "videos").iterdir()) == ["step_000000100.mp4", "step_000000150.mp4"]
     frames = frames_of(runs / "with" / "videos" / "step_000000150.mp4")
     assert len(frames) >= 2 and frames[0].shape == (video.HEIGHT, video.WIDTH, 3)
     # the same metrics, byte for byte, as the same run without videos
@@ -54,11 +58,11 @@ def test_eval_video_renders_the_scored_episodes(runs, tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["video"] == str(out)
     frames = frames_of(out)
-    assert len(frames) == res["length_mean"] + 1            # the reset and every step of the one episode
+    assert len(frames) == res["length_mean"] + 1  # the reset and every step of the one episode
     assert all(f.shape == (video.HEIGHT, video.WIDTH, 3) and f.dtype == np.uint8 for f in frames)
-    body = [f[video.HEIGHT // 4:] for f in frames]           # below the stamped return
-    assert max(np.abs(b.astype(int) - body[0]).max() for b in body) > 20   # the pole moves
-    assert frames[0].std() > 5                                             # not a blank frame
+    body = [f[video.HEIGHT // 4 :] for f in frames]  # below the stamped return
+    assert max(np.abs(b.astype(int) - body[0]).max() for b in body) > 20  # the pole moves
+    assert frames[0].std() > 5  # not a blank frame
     # the same evaluation without a video scores the same return
     plain = evaluate_run(runs / "with", episodes=1)
     assert plain["return_mean"] == res["return_mean"] and plain["length_mean"] == res["length_mean"]
@@ -81,8 +85,10 @@ def test_no_gl_back_end_is_one_paragraph_and_touches_nothing(tmp_path, runs, mon
     monkeypatch.setattr(video, "_chosen", None)
     monkeypatch.setattr(video, "_probe", lambda b: f"cannot open lib{b}")
     monkeypatch.delenv("MUJOCO_GL", raising=False)
-    with pytest.raises(RenderError, match="MUJOCO_GL=egl: cannot open libegl; MUJOCO_GL=osmesa: cannot open "
-                                          "libosmesa.*apt-get install libegl1"):
+    with pytest.raises(
+        RenderError,
+        match="MUJOCO_GL=egl: cannot open libegl; MUJOCO_GL=osmesa: cannot open libosmesa.*apt-get install libegl1",
+    ):
         train(cfg(steps=150, video_every=2), tmp_path / "run", progress=False, quiet=True)
     assert not (tmp_path / "run").exists()
 

@@ -14,10 +14,12 @@ from .config import Config, make_config  # noqa: E402,F401
 def train(env=None, **options):
     """Train (or, with ``resume=RUN_DIR``, continue) a run; see :func:`maxentdp.api.train`."""
     from .api import train as _train
+
     return _train(env, **options)
 
 
 def load(run_dir, seed: int = 0):
     """The trained policy of a run directory; see :func:`maxentdp.api.load`."""
     from .api import load as _load
+
     return _load(run_dir, seed=seed)

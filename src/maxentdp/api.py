@@ -38,8 +38,10 @@ def check_options(options: dict) -> dict:
         if name not in _OPTIONS:
             close = difflib.get_close_matches(name, sorted(_OPTIONS), n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise ConfigError(f"Unknown option {name!r}.{hint} The options are those of `maxentdp train --help`, "
-                              "written with underscores (e.g. auto_alpha=True, eval_every=2000).")
+            raise ConfigError(
+                f"Unknown option {name!r}.{hint} The options are those of `maxentdp train --help`, "
+                "written with underscores (e.g. auto_alpha=True, eval_every=2000)."
+            )
         tp, nullable = _kind(_HINTS[name])
         opt = f"--{name.replace('_', '-')}"
         if v is None and nullable:
@@ -60,8 +62,7 @@ def check_options(options: dict) -> dict:
         else:
             ok, want = isinstance(v, str), "a string"
         if not ok:
-            raise ConfigError(f"Invalid {name}={v!r} ({opt}): expected {want}"
-                              f"{' or None' if nullable else ''}.")
+            raise ConfigError(f"Invalid {name}={v!r} ({opt}): expected {want}{' or None' if nullable else ''}.")
         out[name] = v
     return out
 
@@ -69,11 +70,22 @@ def check_options(options: dict) -> dict:
 def _trainer():
     """The module :mod:`maxentdp.trainer`, imported on first use (it imports JAX)."""
     from . import trainer
+
     return trainer
 
 
-def train(env: str | None = None, *, preset: str = "paper", run_dir=None, resume=None, overwrite: bool = False,
-          seeds=None, progress: bool = True, quiet: bool = False, **options) -> dict:
+def train(
+    env: str | None = None,
+    *,
+    preset: str = "paper",
+    run_dir=None,
+    resume=None,
+    overwrite: bool = False,
+    seeds=None,
+    progress: bool = True,
+    quiet: bool = False,
+    **options,
+) -> dict:
     """Train a run as ``maxentdp train`` does and return its summary.
 
     ``env``, ``preset``, ``run_dir``, ``overwrite``, ``seeds`` and every other option of the command line
@@ -99,8 +111,14 @@ def train(env: str | None = None, *, preset: str = "paper", run_dir=None, resume
         cfg = make_config(preset, **given)
     except TypeError as e:  # pragma: no cover - check_options already refused unknown names
         raise ConfigError(str(e)) from None
-    return _t.train(cfg, run_dir=None if run_dir is None else Path(run_dir), overwrite=overwrite,
-                    progress=progress, quiet=quiet, seeds=seeds)
+    return _t.train(
+        cfg,
+        run_dir=None if run_dir is None else Path(run_dir),
+        overwrite=overwrite,
+        progress=progress,
+        quiet=quiet,
+        seeds=seeds,
+    )
 
 
 class Policy:
@@ -113,10 +131,12 @@ class Policy:
 
     def __init__(self, run_dir: Path, cfg: Config, agent, state, step: int, env, seed: int):
         import jax
+
         self.run_dir, self.config, self.step, self.env_id = Path(run_dir), cfg, int(step), cfg.env
         self._agent, self._state = agent, state
         self.observation_space = env.observation_space
         import gymnasium as gym
+
         rescale = env if isinstance(env, gym.wrappers.RescaleAction) else None
         # make_env rescales the action space to [-1, 1]^d with RescaleAction; the policy maps back through
         # the same wrapper's function, exactly as every training and evaluation step does.
@@ -126,8 +146,10 @@ class Policy:
         self._fns: dict = {}
 
     def __repr__(self) -> str:
-        return (f"Policy({str(self.run_dir)!r}, step={self.step}, env={self.env_id!r}, algo={self.config.algo!r}, "
-                f"obs={self.observation_space.shape}, action={self.action_space.shape})")
+        return (
+            f"Policy({str(self.run_dir)!r}, step={self.step}, env={self.env_id!r}, algo={self.config.algo!r}, "
+            f"obs={self.observation_space.shape}, action={self.action_space.shape})"
+        )
 
     def _fn(self, candidates: int | None):
         """Jitted (state, obs (B, S), keys (B,)) -> actions (B, d) in [-1, 1] for ``candidates``."""
@@ -137,6 +159,7 @@ class Policy:
         import jax.numpy as jnp
 
         from . import networks as nets
+
         agent = self._agent
 
         def one(st, obs, key):
@@ -163,21 +186,24 @@ class Policy:
         """
         import jax
         import jax.numpy as jnp
+
         x = np.asarray(obs, dtype=np.float32)
         S = self._agent.obs_dim
         if x.ndim not in (1, 2) or x.shape[-1] != S:
-            raise ValueError(f"act() takes one observation of shape ({S},) or a batch of shape (B, {S}) for "
-                             f"{self.env_id}; got shape {x.shape}.")
-        if candidates is not None and (isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer))
-                                       or candidates < 1):
+            raise ValueError(
+                f"act() takes one observation of shape ({S},) or a batch of shape (B, {S}) for "
+                f"{self.env_id}; got shape {x.shape}."
+            )
+        if candidates is not None and (
+            isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer)) or candidates < 1
+        ):
             raise ValueError(f"candidates must be a positive integer (1 = one policy sample), not {candidates!r}.")
         if not np.all(np.isfinite(x)):
             raise ValueError("act() got a non-finite observation (NaN or inf).")
         batch = x if x.ndim == 2 else x[None]
         self._key, k = jax.random.split(self._key)
         keys = jax.random.split(k, batch.shape[0])
-        a = np.asarray(self._fn(None if candidates is None else int(candidates))(self._state, jnp.asarray(batch),
-                                                                                  keys))
+        a = np.asarray(self._fn(None if candidates is None else int(candidates))(self._state, jnp.asarray(batch), keys))
         a = np.asarray(self._to_env(a), dtype=self.action_space.dtype)
         return a if x.ndim == 2 else a[0]
 
@@ -195,13 +221,17 @@ def load(run_dir, seed: int = 0) -> Policy:
     from . import envs
     from .config import validate
     from .learner import Learner
+
     _t = _trainer()
     run_dir = Path(run_dir)
     group = _t.seed_group(run_dir)
     if group:
         from .errors import RunDirError
-        raise RunDirError(f"{run_dir} holds the seeds {group} of a --seeds run; load one of them, e.g. "
-                          f"maxentdp.load('{_t.seed_dir(run_dir, group[0])}').")
+
+        raise RunDirError(
+            f"{run_dir} holds the seeds {group} of a --seeds run; load one of them, e.g. "
+            f"maxentdp.load('{_t.seed_dir(run_dir, group[0])}')."
+        )
     cfg = _t.read_run_config(run_dir)
     validate(cfg)
     cfg = cfg.resolved()
@@ -209,8 +239,9 @@ def load(run_dir, seed: int = 0) -> Policy:
     try:
         obs_dim, act_dim = envs.env_dims(env)
         agent = Learner(cfg, obs_dim, act_dim)
-        meta, state, _ = ckpt.load_latest(run_dir / "checkpoints", agent.init(jax.random.PRNGKey(cfg.seed)),
-                                          with_host=False)
+        meta, state, _ = ckpt.load_latest(
+            run_dir / "checkpoints", agent.init(jax.random.PRNGKey(cfg.seed)), with_host=False
+        )
         return Policy(run_dir, cfg, agent, state, meta["step"], env, seed)
     finally:
         env.close()

@@ -58,8 +58,13 @@ def save(ckpt_root: Path, step: int, agent_state, host_arrays: dict, host_meta: 
         host_bytes = buf.getvalue()
         _write(tmp / "agent.msgpack", agent_bytes)
         _write(tmp / "host.npz", host_bytes)
-        meta = {"format_version": FORMAT_VERSION, "package_version": __version__, "step": int(step),
-                "sha256": {"agent.msgpack": _sha(agent_bytes), "host.npz": _sha(host_bytes)}, **host_meta}
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "package_version": __version__,
+            "step": int(step),
+            "sha256": {"agent.msgpack": _sha(agent_bytes), "host.npz": _sha(host_bytes)},
+            **host_meta,
+        }
         _write(tmp / "meta.json", json.dumps(meta, indent=1).encode())
         if final.exists():  # re-saving the same step (e.g. a stop right after a periodic save)
             shutil.rmtree(final)
@@ -74,7 +79,8 @@ def save(ckpt_root: Path, step: int, agent_state, host_arrays: dict, host_meta: 
         raise CheckpointError(
             f"Could not write the checkpoint of step {step} to {ckpt_root} ({e.strerror or e}). The run stopped "
             "rather than train on without checkpoints; free disk space or fix the directory's permissions, then "
-            "continue with `maxentdp train --resume <run-dir>` from the last good checkpoint.") from None
+            "continue with `maxentdp train --resume <run-dir>` from the last good checkpoint."
+        ) from None
     for old in list_checkpoints(ckpt_root)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return final
@@ -91,7 +97,7 @@ def list_checkpoints(ckpt_root: Path) -> list[Path]:
 def latest_step(ckpt_root: Path) -> int:
     """Step of the newest checkpoint directory (0 when none), from its name; its files are not checked."""
     found = list_checkpoints(ckpt_root)
-    return int(found[-1].name[len(PREFIX):]) if found else 0
+    return int(found[-1].name[len(PREFIX) :]) if found else 0
 
 
 def read_meta(path: Path) -> dict:
@@ -102,7 +108,8 @@ def read_meta(path: Path) -> dict:
     if fv > FORMAT_VERSION:
         raise CheckpointError(
             f"Checkpoint {path} has format version {fv}, written by maxentdp {meta.get('package_version')}; this is "
-            f"maxentdp {__version__}, which reads format {FORMAT_VERSION} and older. Upgrade maxentdp to load it.")
+            f"maxentdp {__version__}, which reads format {FORMAT_VERSION} and older. Upgrade maxentdp to load it."
+        )
     return meta
 
 
@@ -129,8 +136,10 @@ def load_latest(ckpt_root: Path, target_state, with_host: bool = True, _relist: 
     a live run): the newer one that replaced it is read instead, without a warning."""
     ckpts = list_checkpoints(ckpt_root)
     if not ckpts:
-        raise CheckpointError(f"No checkpoint found in {ckpt_root}. The run may have stopped before its first "
-                              "save; start it again without --resume (with --overwrite to replace it).")
+        raise CheckpointError(
+            f"No checkpoint found in {ckpt_root}. The run may have stopped before its first "
+            "save; start it again without --resume (with --overwrite to replace it)."
+        )
     for path in reversed(ckpts):
         try:
             return _load_one(path, target_state, with_host)
@@ -139,7 +148,10 @@ def load_latest(ckpt_root: Path, target_state, with_host: bool = True, _relist: 
         except Exception as e:  # truncated, corrupted, missing file
             if not path.exists() and _relist:
                 return load_latest(ckpt_root, target_state, with_host, _relist=False)
-            warnings.warn(f"Checkpoint {path.name} is unreadable ({type(e).__name__}: {e}); trying an older one.",
-                          stacklevel=2)
-    raise CheckpointError(f"Every checkpoint in {ckpt_root} is unreadable (truncated or corrupted). Start the run "
-                          "again without --resume, with --overwrite to set the broken one aside.")
+            warnings.warn(
+                f"Checkpoint {path.name} is unreadable ({type(e).__name__}: {e}); trying an older one.", stacklevel=2
+            )
+    raise CheckpointError(
+        f"Every checkpoint in {ckpt_root} is unreadable (truncated or corrupted). Start the run "
+        "again without --resume, with --overwrite to set the broken one aside."
+    )

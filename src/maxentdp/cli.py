@@ -21,7 +21,7 @@ def _ints(text: str, example: str = "256,256") -> tuple:
     try:
         vals = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as {example}, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as {example}, got {text!r}") from None
     return vals
 
 
@@ -58,56 +58,83 @@ def add_config_options(p: argparse.ArgumentParser) -> None:
 def resume_help() -> str:
     """The ``--resume`` help: what a resumed run may change (the options declared resume-safe)."""
     flags = [o.flag for o in options() if o.resume_safe]
-    return ("continue the run in RUN_DIR from its newest valid checkpoint (only " + ", ".join(flags[:-1])
-            + f" and {flags[-1]} may change)")
+    return (
+        "continue the run in RUN_DIR from its newest valid checkpoint (only "
+        + ", ".join(flags[:-1])
+        + f" and {flags[-1]} may change)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="maxentdp",
         description="Online maximum-entropy RL with diffusion policies (MaxEntDP) on Gymnasium tasks.",
-        epilog="Run `maxentdp COMMAND --help` for the options of a command.")
+        epilog="Run `maxentdp COMMAND --help` for the options of a command.",
+    )
     p.add_argument("--version", action="version", version=f"maxentdp {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     tr = sub.add_parser(
-        "train", help="train a new run or resume one",
+        "train",
+        help="train a new run or resume one",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.dedent("""\
             Train MaxEntDP. Defaults are the paper's configuration (preset 'paper'); every option
             below overrides the chosen preset. Examples:
               maxentdp train --env HalfCheetah-v5
               maxentdp train --env InvertedPendulum-v5 --preset fast --steps 10000 --run-dir runs/ip
-              maxentdp train --resume runs/ip [--steps 20000]"""))
+              maxentdp train --resume runs/ip [--steps 20000]"""),
+    )
     tr.add_argument("--run-dir", default=None, help="output directory (default runs/<env>-<timestamp>)")
     tr.add_argument("--resume", metavar="RUN_DIR", default=None, help=resume_help())
-    tr.add_argument("--overwrite", action="store_true",
-                    help="if --run-dir exists, move it aside (renamed to <dir>.old-<timestamp>) and start afresh")
+    tr.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="if --run-dir exists, move it aside (renamed to <dir>.old-<timestamp>) and start afresh",
+    )
     tr.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    tr.add_argument("--seeds", type=_seeds, default=None, metavar="INTS",
-                    help="train several seeds at once (e.g. 0,1,2,3,4) with one vmapped update, one environment "
-                         "per seed, into RUN_DIR/seed<k> (each an ordinary run directory); resume them together "
-                         "with --resume RUN_DIR")
+    tr.add_argument(
+        "--seeds",
+        type=_seeds,
+        default=None,
+        metavar="INTS",
+        help="train several seeds at once (e.g. 0,1,2,3,4) with one vmapped update, one environment "
+        "per seed, into RUN_DIR/seed<k> (each an ordinary run directory); resume them together "
+        "with --resume RUN_DIR",
+    )
     # --- train --config FILE (how a sweep hands a trial its configuration; see _config_file) ---
-    tr.add_argument("--config", metavar="FILE", default=None,
-                    help="start a new run from the options in FILE: a JSON object of option names written with "
-                         "underscores, e.g. {\"env\": \"Hopper-v5\", \"auto_alpha\": true} (a run's config.json "
-                         "works too); options given on the command line override the file")
+    tr.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help="start a new run from the options in FILE: a JSON object of option names written with "
+        'underscores, e.g. {"env": "Hopper-v5", "auto_alpha": true} (a run\'s config.json '
+        "works too); options given on the command line override the file",
+    )
     # ---
     add_config_options(tr)
 
     ev = sub.add_parser("eval", help="evaluate the newest checkpoint of a run (best-of-C actions by min target Q)")
     ev.add_argument("run_dir", help="a run directory written by `maxentdp train`")
     ev.add_argument("--episodes", type=int, default=None, help="episodes (default: the run's --eval-episodes)")
-    ev.add_argument("--candidates", type=int, default=None,
-                    help="candidate actions per step (default: the run's --eval-candidates; 1 = plain sample)")
+    ev.add_argument(
+        "--candidates",
+        type=int,
+        default=None,
+        help="candidate actions per step (default: the run's --eval-candidates; 1 = plain sample)",
+    )
     ev.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    ev.add_argument("--video", metavar="OUT.mp4", default=None,
-                    help="also render the evaluated episodes off-screen into this MP4 file, the return burnt into "
-                         "the corner (MuJoCo: EGL, else OSMesa; MUJOCO_GL chooses)")
+    ev.add_argument(
+        "--video",
+        metavar="OUT.mp4",
+        default=None,
+        help="also render the evaluated episodes off-screen into this MP4 file, the return burnt into "
+        "the corner (MuJoCo: EGL, else OSMesa; MUJOCO_GL chooses)",
+    )
 
     sw = sub.add_parser(
-        "sweep", help="run an experiment's grid of trials (tasks x variants x seeds), locally or on Ray",
+        "sweep",
+        help="run an experiment's grid of trials (tasks x variants x seeds), locally or on Ray",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.dedent("""\
             Run every trial of an experiment file as a `maxentdp train` process. Rerunning the same
@@ -116,57 +143,100 @@ def build_parser() -> argparse.ArgumentParser:
               maxentdp sweep --list
               maxentdp sweep seed-table1 --runs-dir runs/ --parallel 2
               maxentdp sweep seed-table1 --runs-dir /shared/runs --backend ray --address auto --gpus-per-trial 0.5
-              maxentdp sweep quick --runs-dir runs/try --only 'Pendulum-v1/*' --seeds 0 --steps 3000"""))
+              maxentdp sweep quick --runs-dir runs/try --only 'Pendulum-v1/*' --seeds 0 --steps 3000"""),
+    )
     sw.add_argument("experiment", nargs="?", help="a shipped experiment name (see --list) or the path of a .toml file")
     sw.add_argument("--list", action="store_true", help="list the shipped experiments and exit")
     sw.add_argument("--show", action="store_true", help="print the experiment file and exit")
     sw.add_argument("--dry-run", action="store_true", help="print each trial, its state and its command; run nothing")
-    sw.add_argument("--runs-dir", default="runs", help="where trials go: RUNS_DIR/<experiment>/<env>/<variant>/"
-                                                       "seed<k> (default runs)")
-    sw.add_argument("--backend", choices=["local", "ray"], default="local",
-                    help="local processes (default) or Ray tasks (pip install 'maxentdp[ray]')")
+    sw.add_argument(
+        "--runs-dir",
+        default="runs",
+        help="where trials go: RUNS_DIR/<experiment>/<env>/<variant>/seed<k> (default runs)",
+    )
+    sw.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help="local processes (default) or Ray tasks (pip install 'maxentdp[ray]')",
+    )
     sw.add_argument("--parallel", type=int, default=1, help="local backend: trials at once (default 1)")
-    sw.add_argument("--address", default=None,
-                    help="ray backend: address of an existing cluster (e.g. auto or ray://head:10001); default: "
-                         "start a local Ray instance")
+    sw.add_argument(
+        "--address",
+        default=None,
+        help="ray backend: address of an existing cluster (e.g. auto or ray://head:10001); default: "
+        "start a local Ray instance",
+    )
     sw.add_argument("--cpus-per-trial", type=float, default=1.0, help="ray backend: CPUs each trial reserves")
     sw.add_argument("--gpus-per-trial", type=float, default=0.0, help="ray backend: GPUs each trial reserves")
-    sw.add_argument("--retries", type=int, default=2, help="retries of a failing trial before it is reported "
-                                                          "failed (default 2)")
-    sw.add_argument("--vectorize-seeds", action="store_true",
-                    help="run the seeds of each task-variant as one `train --seeds` process (one vmapped update; "
-                         "the same run directories): fewer processes and compilations; meant for GPUs, not faster "
-                         "on a CPU")
+    sw.add_argument(
+        "--retries", type=int, default=2, help="retries of a failing trial before it is reported failed (default 2)"
+    )
+    sw.add_argument(
+        "--vectorize-seeds",
+        action="store_true",
+        help="run the seeds of each task-variant as one `train --seeds` process (one vmapped update; "
+        "the same run directories): fewer processes and compilations; meant for GPUs, not faster "
+        "on a CPU",
+    )
     sw.add_argument("--seeds", type=_seeds, default=None, metavar="INTS", help="override the experiment's seeds")
     sw.add_argument("--steps", type=int, default=None, help="override the experiment's step budget")
     sw.add_argument("--preset", choices=sorted(PRESETS), default=None, help="override the experiment's preset")
-    sw.add_argument("--heartbeat", type=float, default=600.0, metavar="SECONDS",
-                    help="print the step and newest evaluation of each running trial this often (default 600)")
-    sw.add_argument("--order", choices=["grid", "seed"], default="grid",
-                    help="trial order: grid (each task-variant's seeds together, default) or seed (seed 0 of "
-                         "every task-variant first, then seed 1, ...)")
-    sw.add_argument("--only", action="append", default=None, metavar="ENV[/VARIANT]",
-                    help="run only matching trials (glob patterns; repeatable), e.g. --only HalfCheetah-v5/rnd "
-                         "--only 'Swimmer-v5/ucb-*'")
+    sw.add_argument(
+        "--heartbeat",
+        type=float,
+        default=600.0,
+        metavar="SECONDS",
+        help="print the step and newest evaluation of each running trial this often (default 600)",
+    )
+    sw.add_argument(
+        "--order",
+        choices=["grid", "seed"],
+        default="grid",
+        help="trial order: grid (each task-variant's seeds together, default) or seed (seed 0 of "
+        "every task-variant first, then seed 1, ...)",
+    )
+    sw.add_argument(
+        "--only",
+        action="append",
+        default=None,
+        metavar="ENV[/VARIANT]",
+        help="run only matching trials (glob patterns; repeatable), e.g. --only HalfCheetah-v5/rnd "
+        "--only 'Swimmer-v5/ucb-*'",
+    )
 
     rp = sub.add_parser(
-        "report", help="Table 1 and Figures 1-3 of the seed report from the runs under a directory",
+        "report",
+        help="Table 1 and Figures 1-3 of the seed report from the runs under a directory",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.dedent("""\
             Collect every run directory under RUNS_DIR (any depth), group the runs by task and variant
             and write table1.md, table1.csv, the figures (PNG and PDF) and report.md to --out.
             Example:
-              maxentdp report runs/ --out report/"""))
+              maxentdp report runs/ --out report/"""),
+    )
     rp.add_argument("runs_dir", help="a directory holding run directories (e.g. the --runs-dir of a sweep)")
-    rp.add_argument("--out", required=True, help="output directory for the report (created; an earlier report "
-                                                "there is replaced, anything else is refused)")
-    rp.add_argument("--final-evals", type=int, default=1,
-                    help="'final' return of a run = mean of its last K evaluations (default 1: the evaluation at "
-                         "the run's last step)")
+    rp.add_argument(
+        "--out",
+        required=True,
+        help="output directory for the report (created; an earlier report there is replaced, anything else is refused)",
+    )
+    rp.add_argument(
+        "--final-evals",
+        type=int,
+        default=1,
+        help="'final' return of a run = mean of its last K evaluations (default 1: the evaluation at "
+        "the run's last step)",
+    )
     rp.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples for the IQM 95%% CI")
-    rp.add_argument("--threshold", action="append", default=None, metavar="ENV=RETURN",
-                    help="also tabulate the environment steps until an evaluation first reaches RETURN on ENV "
-                         "(repeatable), e.g. --threshold Hopper-v5=1000")
+    rp.add_argument(
+        "--threshold",
+        action="append",
+        default=None,
+        metavar="ENV=RETURN",
+        help="also tabulate the environment steps until an evaluation first reaches RETURN on ENV "
+        "(repeatable), e.g. --threshold Hopper-v5=1000",
+    )
 
     ce = sub.add_parser("check-env", help="validate an environment before a long run")
     ce.add_argument("env_id", help="a Gymnasium id (use module:Id-v0 to import the module that registers it)")
@@ -192,35 +262,49 @@ def main(argv=None) -> int:
 
 def _dispatch(args) -> int:
     from .errors import ConfigError
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
-             if hasattr(args, f.name) and f.name not in _SKIP}
+
+    given = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(Config)
+        if hasattr(args, f.name) and f.name not in _SKIP
+    }
     if args.command == "train":
         from .trainer import EXIT_INTERRUPTED, Interrupted, resume, train
+
         try:
             preset, given = _config_file(args, given)
             if args.resume is not None:
                 if args.run_dir is not None and args.run_dir != args.resume:
-                    raise ConfigError("Give the run directory once: `maxentdp train --resume RUN_DIR` "
-                                      "(without --run-dir).")
+                    raise ConfigError(
+                        "Give the run directory once: `maxentdp train --resume RUN_DIR` (without --run-dir)."
+                    )
                 if args.seeds is not None:
-                    raise ConfigError("--seeds cannot be combined with --resume: a multi-seed directory resumes "
-                                      "all its seeds (`maxentdp train --resume RUN_DIR`).")
+                    raise ConfigError(
+                        "--seeds cannot be combined with --resume: a multi-seed directory resumes "
+                        "all its seeds (`maxentdp train --resume RUN_DIR`)."
+                    )
                 resume(args.resume, overrides=given, progress=not args.no_progress)
             else:
                 if args.seeds is not None and "seed" in given:
                     raise ConfigError("Give either --seed (one run) or --seeds (several at once), not both.")
                 cfg = make_config(preset, **given)
-                train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, progress=not args.no_progress,
-                      seeds=args.seeds)
+                train(
+                    cfg, run_dir=args.run_dir, overwrite=args.overwrite, progress=not args.no_progress, seeds=args.seeds
+                )
         except Interrupted as e:
-            abandoned = (" (the evaluation in progress was abandoned; the resumed run repeats it)"
-                         if e.abandoned_eval else "")
-            print(f"maxentdp: stopped by signal {e.signum} at step {e.step}; a checkpoint was written{abandoned}. "
-                  "Continue with `maxentdp train --resume <run-dir>`.", file=sys.stderr)
+            abandoned = (
+                " (the evaluation in progress was abandoned; the resumed run repeats it)" if e.abandoned_eval else ""
+            )
+            print(
+                f"maxentdp: stopped by signal {e.signum} at step {e.step}; a checkpoint was written{abandoned}. "
+                "Continue with `maxentdp train --resume <run-dir>`.",
+                file=sys.stderr,
+            )
             return EXIT_INTERRUPTED
         return 0
     if args.command == "eval":
         from .trainer import evaluate_run
+
         if args.episodes is not None and args.episodes < 1:
             raise ConfigError(f"Invalid --episodes={args.episodes}: evaluate at least one episode.")
         if args.candidates is not None and args.candidates < 1:
@@ -229,33 +313,41 @@ def _dispatch(args) -> int:
         if args.json:
             print(json.dumps(r))
         else:
-            print(f"{r['run_dir']} step {r['step']}: return {r['return_mean']:.2f} +- {r['return_std']:.2f} over "
-                  f"{r['episodes']} episodes (mean length {r['length_mean']:.0f})"
-                  + (f"; video {r['video']}" if "video" in r else ""))
+            print(
+                f"{r['run_dir']} step {r['step']}: return {r['return_mean']:.2f} +- {r['return_std']:.2f} over "
+                f"{r['episodes']} episodes (mean length {r['length_mean']:.0f})"
+                + (f"; video {r['video']}" if "video" in r else "")
+            )
         return 0
     if args.command == "sweep":
         return _sweep(args)
     if args.command == "report":
         from .report import cli_report
+
         return cli_report(args)
     if args.command == "check-env":
         from .envs import check_env
+
         if args.steps < 1:
-            raise ConfigError(f"Invalid --steps={args.steps}: check-env must step the environment at least once "
-                              "(default 200).")
+            raise ConfigError(
+                f"Invalid --steps={args.steps}: check-env must step the environment at least once (default 200)."
+            )
         results = check_env(args.env_id, args.steps)
         for name, ok, msg in results:
             print(f"[{'ok' if ok else 'warn' if ok is None else 'FAIL'}] {name}: {msg}")
         if all(ok is not False for _, ok, _ in results):
             warned = sum(ok is None for _, ok, _ in results)
-            print(f"{args.env_id}: ready for maxentdp train" + (f" (read the warning{'s' * (warned > 1)} above)"
-                                                                 if warned else ""))
+            print(
+                f"{args.env_id}: ready for maxentdp train"
+                + (f" (read the warning{'s' * (warned > 1)} above)" if warned else "")
+            )
             return 0
         return 2
     raise AssertionError(args.command)
 
 
 # --- train --config FILE -----------------------------------------------------------------------
+
 
 def _config_file(args, given: dict) -> tuple[str, dict]:
     """The preset and options of ``train``: the command line's over those of ``--config FILE`` (if given);
@@ -265,9 +357,12 @@ def _config_file(args, given: dict) -> tuple[str, dict]:
         return preset or "paper", given
     from .errors import ConfigError
     from .experiments import read_config_file
+
     if args.resume is not None:
-        raise ConfigError("--config starts a new run; a resumed run keeps the configuration saved in its run "
-                          "directory. Drop --config (or --resume, and pass --run-dir for the new run).")
+        raise ConfigError(
+            "--config starts a new run; a resumed run keeps the configuration saved in its run "
+            "directory. Drop --config (or --resume, and pass --run-dir for the new run)."
+        )
     options = read_config_file(args.config)
     if args.seeds is not None:
         options.pop("seed", None)
@@ -277,22 +372,27 @@ def _config_file(args, given: dict) -> tuple[str, dict]:
 
 # ---------------------------------------------------------------------------------------------------
 
+
 def _sweep(args) -> int:
     from . import experiments, rundir, sweep
     from .errors import ConfigError
+
     if args.list:
         for name, path in experiments.shipped().items():
             exp = experiments.load(str(path))
             print(f"{name:14s} {len(exp.trials):4d} trials  {exp.description}")
         return 0
     if not args.experiment:
-        raise ConfigError("Name an experiment: `maxentdp sweep EXPERIMENT --runs-dir DIR` (shipped ones: "
-                          "`maxentdp sweep --list`; or the path of your own .toml file).")
+        raise ConfigError(
+            "Name an experiment: `maxentdp sweep EXPERIMENT --runs-dir DIR` (shipped ones: "
+            "`maxentdp sweep --list`; or the path of your own .toml file)."
+        )
     if args.show:
         print(experiments.resolve(args.experiment).read_text())
         return 0
-    exp = experiments.load(args.experiment, seeds=args.seeds, steps=args.steps, preset=args.preset, only=args.only,
-                           order=args.order)
+    exp = experiments.load(
+        args.experiment, seeds=args.seeds, steps=args.steps, preset=args.preset, only=args.only, order=args.order
+    )
     if args.dry_run:
         exp_dir = rundir.experiment_dir(args.runs_dir, exp.name)
         for t in exp.trials:
@@ -302,22 +402,34 @@ def _sweep(args) -> int:
             cmd = " ".join(sweep.trial_command(t, exp_dir))
             if "--config" in cmd:  # a dry run writes no file: say what it would hold beyond the preset
                 changes = experiments.config_changes(t.config)
-                cmd += "  # " + ", ".join(f"{k}={json.dumps(v)}" for k, v in changes.items()
-                                          if k not in ("env", "seed"))
+                cmd += "  # " + ", ".join(
+                    f"{k}={json.dumps(v)}" for k, v in changes.items() if k not in ("env", "seed")
+                )
             print(f"{t.key:40s} {state:18s} maxentdp {cmd}")
         return 0
 
     sweep.stop_on_sigterm()
-    records = sweep.run_sweep(exp, Path(args.runs_dir), backend=args.backend, parallel=args.parallel,
-                              retries=args.retries, address=args.address, cpus=args.cpus_per_trial,
-                              gpus=args.gpus_per_trial, vectorize=args.vectorize_seeds,
-                              heartbeat_s=args.heartbeat)
+    records = sweep.run_sweep(
+        exp,
+        Path(args.runs_dir),
+        backend=args.backend,
+        parallel=args.parallel,
+        retries=args.retries,
+        address=args.address,
+        cpus=args.cpus_per_trial,
+        gpus=args.gpus_per_trial,
+        vectorize=args.vectorize_seeds,
+        heartbeat_s=args.heartbeat,
+    )
     print(sweep.summary_table(records))
     bad = sweep.failed(records)
     if bad:
-        print(f"maxentdp: {len(bad)} of {len(records)} trials did not finish ({', '.join(bad[:5])}"
-              f"{', ...' if len(bad) > 5 else ''}); see their logs in {Path(args.runs_dir) / exp.name / 'logs'}. "
-              "Fix the cause and rerun the same command: finished trials are skipped.", file=sys.stderr)
+        print(
+            f"maxentdp: {len(bad)} of {len(records)} trials did not finish ({', '.join(bad[:5])}"
+            f"{', ...' if len(bad) > 5 else ''}); see their logs in {Path(args.runs_dir) / exp.name / 'logs'}. "
+            "Fix the cause and rerun the same command: finished trials are skipped.",
+            file=sys.stderr,
+        )
         return 1
     print(f"all {len(records)} trials done. Next: maxentdp report {args.runs_dir} --out report/", file=sys.stderr)
     return 0

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Union
+from typing import Optional, Union
 
 from . import paper
 from .errors import ConfigError
@@ -49,7 +50,7 @@ def paper_temperature(env_id: str) -> Optional[float]:
     return PAPER_TEMPERATURES.get(env_base_name(env_id))
 
 
-def reference_temperature(cfg: "Config") -> float:
+def reference_temperature(cfg: Config) -> float:
     """What the metric ``temperature/alpha_ratio`` divides alpha by: the paper's temperature of
     ``cfg.env``, else the configured one."""
     t = paper_temperature(cfg.env)
@@ -93,8 +94,15 @@ PRESETS = {
 
 #: The ``--help`` groups, in the order ``maxentdp train --help`` and the README show them.
 RUN, TEMPERATURE, DIFFUSION, CRITICS, RND, UCB, EVALUATION, TRACKING = GROUPS = (
-    "run and optimisation", "temperature", "diffusion policy", "critics", "RND exploration", "UCB exploration",
-    "evaluation, logging and checkpoints", "videos and Weights & Biases")
+    "run and optimisation",
+    "temperature",
+    "diffusion policy",
+    "critics",
+    "RND exploration",
+    "UCB exploration",
+    "evaluation, logging and checkpoints",
+    "videos and Weights & Biases",
+)
 
 
 def _num(x) -> str:
@@ -124,8 +132,11 @@ class Bounds:
         if self.kind == "number":
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
         if self.kind == "ints":
-            return (isinstance(v, tuple) and len(v) >= 1
-                    and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v))
+            return (
+                isinstance(v, tuple)
+                and len(v) >= 1
+                and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v)
+            )
         if self.kind == "name":
             return isinstance(v, str) and bool(v.strip())
         raise AssertionError(self.kind)
@@ -153,7 +164,8 @@ class Bounds:
             if hi is not None:
                 return f"{w} must be an integer from {lo} to {hi}"
             return {1: f"{w} must be a positive integer", 0: f"{w} must be a non-negative integer"}.get(
-                lo, f"{w} must be an integer of at least {lo}")
+                lo, f"{w} must be an integer of at least {lo}"
+            )
         if lo is not None and hi is not None:
             return f"{w} must lie in {'(' if self.lo_open else '['}{_num(lo)}, {_num(hi)}{')' if self.hi_open else ']'}"
         if lo == 0 and hi is None:
@@ -171,8 +183,10 @@ class Bounds:
             return "non-empty text"
         noun = ("even " if self.even else "") + ("integer" if self.kind == "int" else "number")
         if self.lo is not None and self.hi is not None:
-            return (f"{noun} in {'(' if self.lo_open else '['}{_num(self.lo)}, {_num(self.hi)}"
-                    f"{')' if self.hi_open else ']'}")
+            return (
+                f"{noun} in {'(' if self.lo_open else '['}{_num(self.lo)}, {_num(self.hi)}"
+                f"{')' if self.hi_open else ']'}"
+            )
         noun = noun if self.kind == "int" else f"finite {noun}"
         if self.lo is not None:
             return f"{noun} {'>' if self.lo_open else '≥'} {_num(self.lo)}"
@@ -181,14 +195,23 @@ class Bounds:
         return noun
 
 
-def integer(lo: int = 1, hi: Optional[int] = None, *, what: str = "it", fix: Optional[str] = None,
-            even: Optional[str] = None) -> Bounds:
-    return Bounds("int", lo, hi, even=even, what=what,
-                  fix=f"Pass a whole number of at least {lo}." if fix is None else fix)
+def integer(
+    lo: int = 1, hi: Optional[int] = None, *, what: str = "it", fix: Optional[str] = None, even: Optional[str] = None
+) -> Bounds:
+    return Bounds(
+        "int", lo, hi, even=even, what=what, fix=f"Pass a whole number of at least {lo}." if fix is None else fix
+    )
 
 
-def number(lo: Optional[float] = None, hi: Optional[float] = None, *, lo_open: bool = False,
-           hi_open: bool = False, what: str = "it", fix: str) -> Bounds:
+def number(
+    lo: Optional[float] = None,
+    hi: Optional[float] = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    what: str = "it",
+    fix: str,
+) -> Bounds:
     return Bounds("number", lo, hi, lo_open, hi_open, what=what, fix=fix)
 
 
@@ -200,130 +223,245 @@ HIDDEN_SIZES = Bounds("ints", what="hidden sizes", fix="For example 256,256.")
 Choices = Union[tuple, Callable[[], tuple], None]
 
 
-def _opt(default, help: str, group: str, bounds: Optional[Bounds] = None, *, choices: Choices = None,
-         structural: bool = False, resume: bool = False):
+def _opt(
+    default,
+    help: str,
+    group: str,
+    bounds: Optional[Bounds] = None,
+    *,
+    choices: Choices = None,
+    structural: bool = False,
+    resume: bool = False,
+):
     """One option: its default, ``--help`` text and group, accepted values (``bounds`` or ``choices``: a
     tuple, or a function returning one), whether it is structural and whether ``--resume`` may change it."""
     if group not in GROUPS:
         raise AssertionError(f"unknown option group {group!r}")
-    return field(default=default, metadata={"help": help, "group": group, "bounds": bounds, "choices": choices,
-                                            "structural": structural, "resume": resume})
+    return field(
+        default=default,
+        metadata={
+            "help": help,
+            "group": group,
+            "bounds": bounds,
+            "choices": choices,
+            "structural": structural,
+            "resume": resume,
+        },
+    )
 
 
 @dataclass(frozen=True)
 class Config:
     # --- run --------------------------------------------------------------------------------
-    env: str = _opt("HalfCheetah-v5", "Gymnasium environment id (any env with a Box action space).", RUN,
-                    structural=True)
-    seed: int = _opt(0, "Random seed; fixes networks, replay sampling, exploration and environment resets.", RUN,
-                     integer(0, MAX_SEED, what="a seed", fix="For example --seed 0."))
-    steps: int = _opt(1_000_000, "Total environment steps of the run (the paper uses 1e6).", RUN, POSITIVE,
-                      resume=True)
-    start_steps: int = _opt(10_000, "Uniformly random warm-up steps before learning starts.", RUN,
-                            integer(0, fix="Pass 0 to start learning at once."))
-    algo: str = _opt("maxentdp", "Algorithm: 'maxentdp' (diffusion policy) or 'sac' (tanh-Gaussian SAC baseline "
-                                 "with automatic temperature, the same critics, replay, RND and UCB).", RUN,
-                     choices=algorithms, structural=True)
+    env: str = _opt(
+        "HalfCheetah-v5", "Gymnasium environment id (any env with a Box action space).", RUN, structural=True
+    )
+    seed: int = _opt(
+        0,
+        "Random seed; fixes networks, replay sampling, exploration and environment resets.",
+        RUN,
+        integer(0, MAX_SEED, what="a seed", fix="For example --seed 0."),
+    )
+    steps: int = _opt(1_000_000, "Total environment steps of the run (the paper uses 1e6).", RUN, POSITIVE, resume=True)
+    start_steps: int = _opt(
+        10_000,
+        "Uniformly random warm-up steps before learning starts.",
+        RUN,
+        integer(0, fix="Pass 0 to start learning at once."),
+    )
+    algo: str = _opt(
+        "maxentdp",
+        "Algorithm: 'maxentdp' (diffusion policy) or 'sac' (tanh-Gaussian SAC baseline "
+        "with automatic temperature, the same critics, replay, RND and UCB).",
+        RUN,
+        choices=algorithms,
+        structural=True,
+    )
     # --- optimisation ---------------------------------------------------------------------------
     batch_size: int = _opt(256, "Replay minibatch size of every update.", RUN, POSITIVE)
-    updates_per_step: int = _opt(1, "Gradient updates per environment step after warm-up (update-to-data ratio; "
-                                    "the paper uses 1).", RUN, POSITIVE)
-    buffer_size: Optional[int] = _opt(None, "Replay capacity in transitions (default: --steps, as in the paper).",
-                                      RUN)  # at least --batch-size: RELATIONS
+    updates_per_step: int = _opt(
+        1,
+        "Gradient updates per environment step after warm-up (update-to-data ratio; the paper uses 1).",
+        RUN,
+        POSITIVE,
+    )
+    buffer_size: Optional[int] = _opt(
+        None, "Replay capacity in transitions (default: --steps, as in the paper).", RUN
+    )  # at least --batch-size: RELATIONS
     gamma: float = _opt(0.99, "Discount factor.", RUN, number(0, 1, fix="The paper uses 0.99."))
-    tau: float = _opt(0.005, "Polyak averaging rate of the target critics.", RUN,
-                      number(0, 1, lo_open=True, fix="The paper uses 0.005."))
+    tau: float = _opt(
+        0.005,
+        "Polyak averaging rate of the target critics.",
+        RUN,
+        number(0, 1, lo_open=True, fix="The paper uses 0.005."),
+    )
     critic_lr: float = _opt(3e-4, "Adam learning rate of the critics.", CRITICS, LEARNING_RATE)
-    actor_lr: float = _opt(3e-4, "Initial Adam learning rate of the noise network (cosine-decayed).", DIFFUSION,
-                           LEARNING_RATE)
-    actor_lr_decay_steps: int = _opt(2_000_000, "Updates over which the actor learning rate decays to 0 (cosine).",
-                                     DIFFUSION, POSITIVE)
+    actor_lr: float = _opt(
+        3e-4, "Initial Adam learning rate of the noise network (cosine-decayed).", DIFFUSION, LEARNING_RATE
+    )
+    actor_lr_decay_steps: int = _opt(
+        2_000_000, "Updates over which the actor learning rate decays to 0 (cosine).", DIFFUSION, POSITIVE
+    )
     # --- temperature ----------------------------------------------------------------------------
     temperature: Optional[float] = _opt(
-        None, "Entropy temperature alpha (default: the paper's per-environment value, "
-              f"{DEFAULT_TEMPERATURE} for other environments). Initial value when --auto-alpha is on.", TEMPERATURE,
-        number(0, lo_open=True, what="the temperature", fix="For example 0.05."))
-    entropy_backup: bool = _opt(True, "Subtract alpha*log pi(a'|s') in the critic target (docs/algorithm.md §4).",
-                                TEMPERATURE, structural=True)
-    auto_alpha: bool = _opt(False, "Learn the temperature SAC-style to reach --target-entropy (seed Eq. 8).",
-                            TEMPERATURE, structural=True)
-    target_entropy: Optional[float] = _opt(None, "Target entropy of --auto-alpha (default: -dim(A)).", TEMPERATURE,
-                                           number(what="the target entropy", fix="Leave it out for -dim(A)."))
+        None,
+        "Entropy temperature alpha (default: the paper's per-environment value, "
+        f"{DEFAULT_TEMPERATURE} for other environments). Initial value when --auto-alpha is on.",
+        TEMPERATURE,
+        number(0, lo_open=True, what="the temperature", fix="For example 0.05."),
+    )
+    entropy_backup: bool = _opt(
+        True, "Subtract alpha*log pi(a'|s') in the critic target (docs/algorithm.md §4).", TEMPERATURE, structural=True
+    )
+    auto_alpha: bool = _opt(
+        False, "Learn the temperature SAC-style to reach --target-entropy (seed Eq. 8).", TEMPERATURE, structural=True
+    )
+    target_entropy: Optional[float] = _opt(
+        None,
+        "Target entropy of --auto-alpha (default: -dim(A)).",
+        TEMPERATURE,
+        number(what="the target entropy", fix="Leave it out for -dim(A)."),
+    )
     alpha_lr: float = _opt(3e-4, "Adam learning rate of log alpha under --auto-alpha.", TEMPERATURE, LEARNING_RATE)
     # --- diffusion policy -----------------------------------------------------------------------
     diffusion_steps: int = _opt(20, "T: DDPM sampling steps of the policy.", DIFFUSION, POSITIVE, structural=True)
-    qne_candidates: int = _opt(500, "K: candidate actions of Q-weighted noise estimation (docs/algorithm.md §5).",
-                               DIFFUSION, POSITIVE)
-    actor_target: str = _opt("qne", "Noise target of the actor loss: qne (the paper), qsm or idem.", DIFFUSION,
-                             choices=("qne", "qsm", "idem"), structural=True)
-    logprob_samples: int = _opt(50, "N: noise samples per grid step of the log-probability estimate "
-                                    "(docs/algorithm.md §6).", DIFFUSION, POSITIVE)
-    logprob_steps: int = _opt(20, "Grid steps of the log-probability estimate (the paper uses 20; "
-                                  "docs/algorithm.md §6).", DIFFUSION, POSITIVE)
-    logprob_rule: str = _opt("paper", "Quadrature of Eq. 7: 'paper' (each interval at one end, the seed's rule) or "
-                                      "'midpoint' (midpoints of an even log-SNR grid; far less biased).", DIFFUSION,
-                             choices=("paper", "midpoint"))
-    actor_hidden: tuple = _opt((256, 256), "Hidden sizes of the noise-prediction MLP.", DIFFUSION, HIDDEN_SIZES,
-                               structural=True)
-    time_hidden: tuple = _opt((128, 128), "Hidden sizes of the time-embedding MLP.", DIFFUSION, HIDDEN_SIZES,
-                              structural=True)
-    fourier_features: int = _opt(64, "Outputs of the learnable Fourier time features (cos and sin halves).",
-                                 DIFFUSION, integer(1, even="cos and sin halves"), structural=True)
+    qne_candidates: int = _opt(
+        500, "K: candidate actions of Q-weighted noise estimation (docs/algorithm.md §5).", DIFFUSION, POSITIVE
+    )
+    actor_target: str = _opt(
+        "qne",
+        "Noise target of the actor loss: qne (the paper), qsm or idem.",
+        DIFFUSION,
+        choices=("qne", "qsm", "idem"),
+        structural=True,
+    )
+    logprob_samples: int = _opt(
+        50,
+        "N: noise samples per grid step of the log-probability estimate (docs/algorithm.md §6).",
+        DIFFUSION,
+        POSITIVE,
+    )
+    logprob_steps: int = _opt(
+        20, "Grid steps of the log-probability estimate (the paper uses 20; docs/algorithm.md §6).", DIFFUSION, POSITIVE
+    )
+    logprob_rule: str = _opt(
+        "paper",
+        "Quadrature of Eq. 7: 'paper' (each interval at one end, the seed's rule) or "
+        "'midpoint' (midpoints of an even log-SNR grid; far less biased).",
+        DIFFUSION,
+        choices=("paper", "midpoint"),
+    )
+    actor_hidden: tuple = _opt(
+        (256, 256), "Hidden sizes of the noise-prediction MLP.", DIFFUSION, HIDDEN_SIZES, structural=True
+    )
+    time_hidden: tuple = _opt(
+        (128, 128), "Hidden sizes of the time-embedding MLP.", DIFFUSION, HIDDEN_SIZES, structural=True
+    )
+    fourier_features: int = _opt(
+        64,
+        "Outputs of the learnable Fourier time features (cos and sin halves).",
+        DIFFUSION,
+        integer(1, even="cos and sin halves"),
+        structural=True,
+    )
     # --- critics --------------------------------------------------------------------------------
-    critics: int = _opt(2, "Number of critics in the ensemble (2 = clipped double Q).", CRITICS, POSITIVE,
-                        structural=True)
-    critic_hidden: tuple = _opt((256, 256), "Hidden sizes of each critic MLP.", CRITICS, HIDDEN_SIZES,
-                                structural=True)
-    critic_subset: int = _opt(2, "The critic target and QNE weights use the min over a random subset of this many "
-                                 "critics (REDQ rule; with 2 critics it is the paper's min of two).", CRITICS,
-                              POSITIVE)  # at most --critics: RELATIONS
+    critics: int = _opt(
+        2, "Number of critics in the ensemble (2 = clipped double Q).", CRITICS, POSITIVE, structural=True
+    )
+    critic_hidden: tuple = _opt((256, 256), "Hidden sizes of each critic MLP.", CRITICS, HIDDEN_SIZES, structural=True)
+    critic_subset: int = _opt(
+        2,
+        "The critic target and QNE weights use the min over a random subset of this many "
+        "critics (REDQ rule; with 2 critics it is the paper's min of two).",
+        CRITICS,
+        POSITIVE,
+    )  # at most --critics: RELATIONS
     # --- RND ------------------------------------------------------------------------------------
-    rnd: bool = _opt(False, "Add a Random Network Distillation intrinsic reward (Burda et al. 2018).", RND,
-                     structural=True)
-    rnd_coef: float = _opt(0.1, "Coefficient of the normalised RND bonus added to the reward.", RND,
-                           EXPLORATION_COEF)
-    rnd_embed: int = _opt(128, "Output size of the RND target and predictor networks.", RND, POSITIVE,
-                          structural=True)
+    rnd: bool = _opt(
+        False, "Add a Random Network Distillation intrinsic reward (Burda et al. 2018).", RND, structural=True
+    )
+    rnd_coef: float = _opt(0.1, "Coefficient of the normalised RND bonus added to the reward.", RND, EXPLORATION_COEF)
+    rnd_embed: int = _opt(128, "Output size of the RND target and predictor networks.", RND, POSITIVE, structural=True)
     rnd_hidden: tuple = _opt((256, 256), "Hidden sizes of the RND networks.", RND, HIDDEN_SIZES, structural=True)
     rnd_lr: float = _opt(3e-4, "Adam learning rate of the RND predictor.", RND, LEARNING_RATE)
-    rnd_norm: str = _opt("std", "Bonus normalisation: 'std' (divide by its running std, Burda et al.) or 'none'.",
-                         RND, choices=("std", "none"))
+    rnd_norm: str = _opt(
+        "std",
+        "Bonus normalisation: 'std' (divide by its running std, Burda et al.) or 'none'.",
+        RND,
+        choices=("std", "none"),
+    )
     # --- UCB ------------------------------------------------------------------------------------
-    ucb_coef: float = _opt(0.0, "lambda: act by argmax mean + lambda*std over the critic ensemble (0 = off).", UCB,
-                           EXPLORATION_COEF)
+    ucb_coef: float = _opt(
+        0.0, "lambda: act by argmax mean + lambda*std over the critic ensemble (0 = off).", UCB, EXPLORATION_COEF
+    )
     ucb_candidates: int = _opt(10, "Policy samples scored by the UCB rule when --ucb-coef > 0.", UCB, POSITIVE)
     # --- arithmetic ------------------------------------------------------------------------------
     matmul_precision: str = _opt(
-        "float32", "Matrix products of every network: 'float32' (the paper's arithmetic, also on GPUs, where JAX "
-                   "would otherwise use TF32), 'tensorfloat32' (TF32 on GPUs that have it; a CPU computes float32) or "
-                   "'bfloat16' (operands rounded to bfloat16, float32 accumulation; faster on CPUs with "
-                   "AMX/AVX512-BF16 and on GPUs, but QNE's softmax(Q/alpha) amplifies the rounding, see "
-                   "benchmarks/RESULTS.md).", RUN, choices=MATMUL_PRECISIONS)
+        "float32",
+        "Matrix products of every network: 'float32' (the paper's arithmetic, also on GPUs, where JAX "
+        "would otherwise use TF32), 'tensorfloat32' (TF32 on GPUs that have it; a CPU computes float32) or "
+        "'bfloat16' (operands rounded to bfloat16, float32 accumulation; faster on CPUs with "
+        "AMX/AVX512-BF16 and on GPUs, but QNE's softmax(Q/alpha) amplifies the rounding, see "
+        "benchmarks/RESULTS.md).",
+        RUN,
+        choices=MATMUL_PRECISIONS,
+    )
     # --- evaluation, logging, checkpoints -------------------------------------------------------
-    eval_every: int = _opt(10_000, "Evaluate every this many environment steps (and at the end).", EVALUATION,
-                           POSITIVE, resume=True)
-    eval_episodes: int = _opt(10, "Episodes per evaluation.", EVALUATION,
-                              integer(0, fix="Pass 0 to disable evaluation."), resume=True)
-    eval_candidates: int = _opt(10, "Evaluation samples this many actions and takes the best by min target Q "
-                                    "(1 = plain sample).", EVALUATION, POSITIVE, resume=True)
+    eval_every: int = _opt(
+        10_000, "Evaluate every this many environment steps (and at the end).", EVALUATION, POSITIVE, resume=True
+    )
+    eval_episodes: int = _opt(
+        10, "Episodes per evaluation.", EVALUATION, integer(0, fix="Pass 0 to disable evaluation."), resume=True
+    )
+    eval_candidates: int = _opt(
+        10,
+        "Evaluation samples this many actions and takes the best by min target Q (1 = plain sample).",
+        EVALUATION,
+        POSITIVE,
+        resume=True,
+    )
     log_every: int = _opt(1_000, "Write training metrics every this many steps.", EVALUATION, POSITIVE, resume=True)
-    checkpoint_every: int = _opt(10_000, "Write a checkpoint every this many steps (and at the end).", EVALUATION,
-                                 POSITIVE, resume=True)
+    checkpoint_every: int = _opt(
+        10_000, "Write a checkpoint every this many steps (and at the end).", EVALUATION, POSITIVE, resume=True
+    )
     keep_checkpoints: int = _opt(2, "Number of most recent checkpoints kept.", EVALUATION, POSITIVE, resume=True)
-    preset: str = _opt("paper", "Preset the other values start from: 'paper' (the paper exactly), 'lite' (the "
-                                "paper's algorithm and networks with cheaper estimators, for MuJoCo on a CPU) or "
-                                "'fast' (tiny, for toy tasks and tests).", RUN, choices=tuple(PRESETS))
+    preset: str = _opt(
+        "paper",
+        "Preset the other values start from: 'paper' (the paper exactly), 'lite' (the "
+        "paper's algorithm and networks with cheaper estimators, for MuJoCo on a CPU) or "
+        "'fast' (tiny, for toy tasks and tests).",
+        RUN,
+        choices=tuple(PRESETS),
+    )
     # --- videos and Weights & Biases (never change what is trained or measured) ---------------------
-    video_every: int = _opt(0, "Record the first episode of every this many evaluations (and of the last one) to "
-                               "RUN_DIR/videos/step_XXXXXXXXX.mp4 (0 = off; needs off-screen OpenGL: EGL or OSMesa).",
-                            TRACKING, integer(0, fix="Pass 0 to record no videos."), resume=True)
-    wandb: bool = _opt(False, "Mirror the configuration, every metric and the videos to Weights & Biases "
-                              "(pip install 'maxentdp[wandb]'; WANDB_MODE=offline keeps it on this machine).",
-                       TRACKING, resume=True)
-    wandb_project: str = _opt("maxentdp", "W&B project of --wandb.", TRACKING,
-                              Bounds("name", fix="For example --wandb-project maxentdp."), resume=True)
-    wandb_group: Optional[str] = _opt(None, "W&B group of --wandb (a sweep passes its experiment's name; a --seeds "
-                                            "run its run directory's name).", TRACKING, resume=True)
+    video_every: int = _opt(
+        0,
+        "Record the first episode of every this many evaluations (and of the last one) to "
+        "RUN_DIR/videos/step_XXXXXXXXX.mp4 (0 = off; needs off-screen OpenGL: EGL or OSMesa).",
+        TRACKING,
+        integer(0, fix="Pass 0 to record no videos."),
+        resume=True,
+    )
+    wandb: bool = _opt(
+        False,
+        "Mirror the configuration, every metric and the videos to Weights & Biases "
+        "(pip install 'maxentdp[wandb]'; WANDB_MODE=offline keeps it on this machine).",
+        TRACKING,
+        resume=True,
+    )
+    wandb_project: str = _opt(
+        "maxentdp",
+        "W&B project of --wandb.",
+        TRACKING,
+        Bounds("name", fix="For example --wandb-project maxentdp."),
+        resume=True,
+    )
+    wandb_group: Optional[str] = _opt(
+        None,
+        "W&B group of --wandb (a sweep passes its experiment's name; a --seeds run its run directory's name).",
+        TRACKING,
+        resume=True,
+    )
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -337,23 +475,29 @@ class Config:
     def resolved_buffer_size(self) -> int:
         return int(self.buffer_size if self.buffer_size is not None else self.steps)
 
-    def resolved(self) -> "Config":
+    def resolved(self) -> Config:
         """Fill the defaults that depend on other fields (temperature, buffer size)."""
-        return dataclasses.replace(self, temperature=self.resolved_temperature,
-                                   buffer_size=self.resolved_buffer_size,
-                                   auto_alpha=self.auto_alpha or self.algo == "sac")
+        return dataclasses.replace(
+            self,
+            temperature=self.resolved_temperature,
+            buffer_size=self.resolved_buffer_size,
+            auto_alpha=self.auto_alpha or self.algo == "sac",
+        )
 
     def to_dict(self) -> dict:
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
-                for f in dataclasses.fields(self)}
+        return {
+            f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in dataclasses.fields(self)
+        }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Config":
+    def from_dict(cls, d: dict) -> Config:
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = set(d) - set(names)
         if unknown:
-            raise ConfigError(f"Unknown configuration keys {sorted(unknown)}. The run was written by an "
-                              "incompatible maxentdp version; train it with that version.")
+            raise ConfigError(
+                f"Unknown configuration keys {sorted(unknown)}. The run was written by an "
+                "incompatible maxentdp version; train it with that version."
+            )
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
         return cls(**kw)
 
@@ -372,20 +516,41 @@ class Relation:
 
 
 RELATIONS = (
-    Relation("video_every", "0 when --eval-episodes is 0", lambda c: c.video_every > 0 and c.eval_episodes == 0,
-             "videos record evaluation episodes, and --eval-episodes=0 turns evaluation off",
-             "Evaluate at least one episode, or leave --video-every out."),
-    Relation("start_steps", "< --steps", lambda c: c.start_steps >= c.steps,
-             "the random warm-up is not shorter than the run (--steps={steps}), so nothing would be learned",
-             "Lower --start-steps or raise --steps."),
-    Relation("start_steps", "0 or ≥ --batch-size", lambda c: 0 < c.start_steps < c.batch_size,
-             "it is smaller than --batch-size={batch_size}", "Warm up with at least one batch."),
-    Relation("buffer_size", "integer ≥ --batch-size",
-             lambda c: c.buffer_size is not None and (not isinstance(c.buffer_size, int)
-                                                      or c.buffer_size < c.batch_size),
-             "it must be an integer of at least --batch-size", "Pass a larger capacity."),
-    Relation("critic_subset", "≤ --critics", lambda c: c.critic_subset > c.critics,
-             "it exceeds the ensemble size --critics={critics}", "Pass at most the number of critics."),
+    Relation(
+        "video_every",
+        "0 when --eval-episodes is 0",
+        lambda c: c.video_every > 0 and c.eval_episodes == 0,
+        "videos record evaluation episodes, and --eval-episodes=0 turns evaluation off",
+        "Evaluate at least one episode, or leave --video-every out.",
+    ),
+    Relation(
+        "start_steps",
+        "< --steps",
+        lambda c: c.start_steps >= c.steps,
+        "the random warm-up is not shorter than the run (--steps={steps}), so nothing would be learned",
+        "Lower --start-steps or raise --steps.",
+    ),
+    Relation(
+        "start_steps",
+        "0 or ≥ --batch-size",
+        lambda c: 0 < c.start_steps < c.batch_size,
+        "it is smaller than --batch-size={batch_size}",
+        "Warm up with at least one batch.",
+    ),
+    Relation(
+        "buffer_size",
+        "integer ≥ --batch-size",
+        lambda c: c.buffer_size is not None and (not isinstance(c.buffer_size, int) or c.buffer_size < c.batch_size),
+        "it must be an integer of at least --batch-size",
+        "Pass a larger capacity.",
+    ),
+    Relation(
+        "critic_subset",
+        "≤ --critics",
+        lambda c: c.critic_subset > c.critics,
+        "it exceeds the ensemble size --critics={critics}",
+        "Pass at most the number of critics.",
+    ),
 )
 
 
@@ -425,9 +590,19 @@ class Option:
 
 def options() -> tuple[Option, ...]:
     """Every option of :class:`Config`, in field order."""
-    return tuple(Option(f.name, f.default, f.metadata["help"], f.metadata["group"], f.metadata["bounds"],
-                        f.metadata["choices"], f.metadata["structural"], f.metadata["resume"])
-                 for f in dataclasses.fields(Config))
+    return tuple(
+        Option(
+            f.name,
+            f.default,
+            f.metadata["help"],
+            f.metadata["group"],
+            f.metadata["bounds"],
+            f.metadata["choices"],
+            f.metadata["structural"],
+            f.metadata["resume"],
+        )
+        for f in dataclasses.fields(Config)
+    )
 
 
 def make_config(preset: str = "paper", **overrides) -> Config:

@@ -74,6 +74,7 @@ def sampler_logsnr(T: int):
 # Log-probability estimate (seed Eq. 7)
 # --------------------------------------------------------------------------------------------
 
+
 def logprob_grid(T: int, rule: str = "paper"):
     """Evaluation points ``alpha_bar_i`` and quadrature weights ``w_i`` of the Eq. 7 sum.
 
@@ -116,19 +117,20 @@ def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: boo
 
     def step(i, abi, lsnr):
         eps = rng.normal(jax.random.fold_in(key, i), (*a.shape[:-1], N, d))
-        a_t = jnp.sqrt(abi) * a[..., None, :] + jnp.sqrt(1 - abi) * eps              # (..., N, d)
+        a_t = jnp.sqrt(abi) * a[..., None, :] + jnp.sqrt(1 - abi) * eps  # (..., N, d)
         eps_t = clipped_eps(a_t, eps_fn(a_t, lsnr), abi)
-        return jnp.mean(jnp.sum((eps - eps_t) ** 2, axis=-1), axis=-1)               # (...)
+        return jnp.mean(jnp.sum((eps - eps_t) ** 2, axis=-1), axis=-1)  # (...)
 
     xs = (jnp.arange(T), ab, logsnr_from_alpha_bar(ab))
-    err = jax.lax.map(lambda x: step(*x), xs) if map_steps else jax.vmap(step)(*xs)   # (T, ...)
-    err = jnp.moveaxis(err, 0, -1)                                                     # (..., T)
+    err = jax.lax.map(lambda x: step(*x), xs) if map_steps else jax.vmap(step)(*xs)  # (T, ...)
+    err = jnp.moveaxis(err, 0, -1)  # (..., T)
     return -0.5 * d * math.log(2 * math.pi * math.e) + jnp.sum(w * (d * ab - err), axis=-1)
 
 
 # --------------------------------------------------------------------------------------------
 # Actor targets (QNE, Dong et al. 2025; QSM; iDEM: docs/algorithm.md §5)
 # --------------------------------------------------------------------------------------------
+
 
 def noise_actions(key, a):
     """Step 1 of QNE: t ~ U(1e-3, T_end), a_t = sqrt(ab) a + sqrt(1 - ab) eps. Returns (a_t, ab, eps)."""

@@ -23,11 +23,14 @@ def make_env(env_id: str, **make_kwargs) -> gym.Env:
     except gym.error.Error as e:  # NameNotFound, VersionNotFound, NamespaceNotFound, ...
         raise EnvError(
             f"Unknown environment id {env_id!r} ({e}). Check the spelling and version (the MuJoCo tasks are "
-            "e.g. HalfCheetah-v5, Hopper-v5); `python -c \"import gymnasium; gymnasium.pprint_registry()\"` lists "
-            "the registered ids, and a custom environment must be registered before it is used.") from None
+            'e.g. HalfCheetah-v5, Hopper-v5); `python -c "import gymnasium; gymnasium.pprint_registry()"` lists '
+            "the registered ids, and a custom environment must be registered before it is used."
+        ) from None
     except Exception as e:  # a dependency missing, a broken constructor
-        raise EnvError(f"Could not create environment {env_id!r}: {type(e).__name__}: {e}. Install what it needs "
-                       "(MuJoCo tasks need `pip install gymnasium[mujoco]`).") from None
+        raise EnvError(
+            f"Could not create environment {env_id!r}: {type(e).__name__}: {e}. Install what it needs "
+            "(MuJoCo tasks need `pip install gymnasium[mujoco]`)."
+        ) from None
     check_spaces(env, env_id)
     low, high = env.action_space.low, env.action_space.high
     if not (np.all(low == -1.0) and np.all(high == 1.0)):
@@ -43,17 +46,20 @@ def check_spaces(env: gym.Env, env_id: str) -> None:
         env.close()
         raise EnvError(
             f"Environment {env_id!r} has a {type(a).__name__} action space; maxentdp trains diffusion policies "
-            "over continuous actions and needs a gymnasium.spaces.Box. Use an environment with continuous actions.")
+            "over continuous actions and needs a gymnasium.spaces.Box. Use an environment with continuous actions."
+        )
     if len(a.shape) != 1 or not (np.all(np.isfinite(a.low)) and np.all(np.isfinite(a.high))):
         env.close()
         raise EnvError(
             f"Environment {env_id!r} has an action space {a} that is not a flat Box with finite bounds; actions "
-            "are rescaled to [-1, 1], which needs finite low/high. Wrap the environment to bound and flatten them.")
+            "are rescaled to [-1, 1], which needs finite low/high. Wrap the environment to bound and flatten them."
+        )
     if not isinstance(o, gym.spaces.Box) or len(o.shape) != 1:
         env.close()
         raise EnvError(
             f"Environment {env_id!r} has the observation space {o}; maxentdp needs a flat (1-D) Box. Wrap it, "
-            "e.g. with gymnasium.wrappers.FlattenObservation, and register the wrapped environment.")
+            "e.g. with gymnasium.wrappers.FlattenObservation, and register the wrapped environment."
+        )
 
 
 #: Action bounds beyond this magnitude draw a check-env warning: rescaled to [-1, 1], such a space leaves the
@@ -67,9 +73,11 @@ def wide_action_bounds(env: gym.Env) -> str | None:
     widest = float(max(np.max(np.abs(space.low)), np.max(np.abs(space.high))))
     if widest <= WIDE_ACTION_BOUND:
         return None
-    return (f"the action bounds reach {widest:.3g}; maxentdp rescales actions to [-1, 1], so the warm-up acts "
-            "uniformly over that whole range and the policy's output resolution is that range times float32's. "
-            "Bound the action space to the range the actuators really use (e.g. with a wrapper).")
+    return (
+        f"the action bounds reach {widest:.3g}; maxentdp rescales actions to [-1, 1], so the warm-up acts "
+        "uniformly over that whole range and the policy's output resolution is that range times float32's. "
+        "Bound the action space to the range the actuators really use (e.g. with a wrapper)."
+    )
 
 
 def env_dims(env: gym.Env) -> tuple[int, int]:
@@ -107,8 +115,10 @@ def get_state(env) -> tuple[dict, dict]:
     buf = np.zeros(mujoco.mj_stateSize(u.model, spec), np.float64)
     mujoco.mj_getState(u.model, u.data, buf, spec)
     tl = _find_wrapper(env, gym.wrappers.TimeLimit)
-    meta = {"np_random": u.np_random.bit_generator.state,
-            "elapsed_steps": None if tl is None else int(tl._elapsed_steps)}
+    meta = {
+        "np_random": u.np_random.bit_generator.state,
+        "elapsed_steps": None if tl is None else int(tl._elapsed_steps),
+    }
     return meta, {"env/mj_state": buf}
 
 
@@ -117,8 +127,9 @@ def set_state(env, meta: dict, arrays: dict) -> bool:
     mujoco, u = _mujoco(env)
     if mujoco is None or "env/mj_state" not in arrays:
         return False
-    mujoco.mj_setState(u.model, u.data, np.asarray(arrays["env/mj_state"], np.float64),
-                       mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_setState(
+        u.model, u.data, np.asarray(arrays["env/mj_state"], np.float64), mujoco.mjtState.mjSTATE_INTEGRATION
+    )
     u.np_random.bit_generator.state = meta["np_random"]
     tl = _find_wrapper(env, gym.wrappers.TimeLimit)
     if tl is not None and meta.get("elapsed_steps") is not None:
@@ -130,6 +141,7 @@ def set_state(env, meta: dict, arrays: dict) -> bool:
 # maxentdp check-env
 # --------------------------------------------------------------------------------------------
 
+
 def check_env(env_id: str, steps: int = 200) -> list[tuple[str, bool, str]]:
     """Validate an environment before a long run: [(check, passed, message)], stopping at the first
     failure that makes later checks meaningless.
@@ -137,7 +149,8 @@ def check_env(env_id: str, steps: int = 200) -> list[tuple[str, bool, str]]:
     After the spaces maxentdp needs (a flat Box of observations, a bounded flat Box of actions), Gymnasium's
     own checker runs (what it finds fails the check too, so the two never disagree), then this project's
     checks with their fixes: the reset/step API on a rollout of random actions, observations of the
-    declared shape and dtype, finite observations and rewards, and reproducibility from reset(seed=...). ``passed`` is None for a warning."""
+    declared shape and dtype, finite observations and rewards, and reproducibility from reset(seed=...).
+    ``passed`` is None for a warning."""
     out: list[tuple[str, bool, str]] = []
 
     def fail(name, msg):
@@ -148,8 +161,9 @@ def check_env(env_id: str, steps: int = 200) -> list[tuple[str, bool, str]]:
         env = make_env(env_id)
     except EnvError as e:
         return fail("spaces", str(e))
-    out.append(("spaces", True, f"observation {env.observation_space}, action {env.action_space} "
-                                "(rescaled to [-1, 1])"))
+    out.append(
+        ("spaces", True, f"observation {env.observation_space}, action {env.action_space} (rescaled to [-1, 1])")
+    )
     wide = wide_action_bounds(env)
     if wide:
         out.append(("action bounds", None, wide))
@@ -159,16 +173,22 @@ def check_env(env_id: str, steps: int = 200) -> list[tuple[str, bool, str]]:
     def rollout(seed):
         r = env.reset(seed=seed)
         if not (isinstance(r, tuple) and len(r) == 2 and isinstance(r[1], dict)):
-            raise _Bad("reset", f"reset() returned {type(r).__name__} of length {len(r) if isinstance(r, tuple) else '-'};"
-                                " Gymnasium >= 0.26 envs return (observation, info dict). Update the env's reset().")
+            raise _Bad(
+                "reset",
+                f"reset() returned {type(r).__name__} of length {len(r) if isinstance(r, tuple) else '-'};"
+                " Gymnasium >= 0.26 envs return (observation, info dict). Update the env's reset().",
+            )
         obs_list = [r[0]]
         rng = np.random.default_rng(seed)
         for _ in range(steps):
             s = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
             if not (isinstance(s, tuple) and len(s) == 5):
-                raise _Bad("step", f"step() returned a tuple of length {len(s) if isinstance(s, tuple) else '-'}; "
-                                   "Gymnasium envs return (obs, reward, terminated, truncated, info). Split the old "
-                                   "`done` into `terminated` (a true end) and `truncated` (a time limit).")
+                raise _Bad(
+                    "step",
+                    f"step() returned a tuple of length {len(s) if isinstance(s, tuple) else '-'}; "
+                    "Gymnasium envs return (obs, reward, terminated, truncated, info). Split the old "
+                    "`done` into `terminated` (a true end) and `truncated` (a time limit).",
+                )
             o, rew, term, trunc, _ = s
             if not np.isscalar(rew) and np.asarray(rew).shape != ():
                 raise _Bad("step", f"the reward is not a scalar (shape {np.asarray(rew).shape}).")
@@ -185,25 +205,43 @@ def check_env(env_id: str, steps: int = 200) -> list[tuple[str, bool, str]]:
         for i, o in enumerate(a):
             o = np.asarray(o)
             if o.shape != obs_space.shape:
-                return fail("observations", f"observation {i} has shape {o.shape}, but the observation space "
-                                            f"declares {obs_space.shape}. Make them agree.")
+                return fail(
+                    "observations",
+                    f"observation {i} has shape {o.shape}, but the observation space "
+                    f"declares {obs_space.shape}. Make them agree.",
+                )
             if not np.can_cast(o.dtype, np.float32, casting="same_kind"):
-                return fail("observations", f"observation {i} has dtype {o.dtype}; a float Box needs floating "
-                                            "observations. Cast them in the env.")
+                return fail(
+                    "observations",
+                    f"observation {i} has dtype {o.dtype}; a float Box needs floating "
+                    "observations. Cast them in the env.",
+                )
             if o.dtype != obs_space.dtype:
-                return fail("observations", f"observation {i} has dtype {o.dtype}, but the space declares "
-                                            f"{obs_space.dtype}. Return observations of the declared dtype.")
+                return fail(
+                    "observations",
+                    f"observation {i} has dtype {o.dtype}, but the space declares "
+                    f"{obs_space.dtype}. Return observations of the declared dtype.",
+                )
             if not np.all(np.isfinite(o)):
-                return fail("finite", f"observation {i} contains NaN or inf: {o}. Fix the env's dynamics or "
-                                      "clip its outputs.")
-        out.append(("observations", True, f"{len(a)} observations of shape {obs_space.shape}, dtype "
-                                          f"{obs_space.dtype}, all finite"))
+                return fail(
+                    "finite", f"observation {i} contains NaN or inf: {o}. Fix the env's dynamics or clip its outputs."
+                )
+        out.append(
+            (
+                "observations",
+                True,
+                f"{len(a)} observations of shape {obs_space.shape}, dtype {obs_space.dtype}, all finite",
+            )
+        )
         b = rollout(0)
         same = len(a) == len(b) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
         if not same:
-            return fail("seeding", "two rollouts after reset(seed=0) with the same actions differ; the env does "
-                                   "not seed its randomness from reset(seed=...) (use self.np_random after "
-                                   "super().reset(seed=seed)). Runs would not be reproducible.")
+            return fail(
+                "seeding",
+                "two rollouts after reset(seed=0) with the same actions differ; the env does "
+                "not seed its randomness from reset(seed=...) (use self.np_random after "
+                "super().reset(seed=seed)). Runs would not be reproducible.",
+            )
         out.append(("seeding", True, "reset(seed=0) + the same actions reproduces the rollout exactly"))
     except _Bad as e:
         return fail(e.check, e.msg)
@@ -227,6 +265,7 @@ def gymnasium_check(env_id: str) -> tuple[str, bool, str]:
     """Gymnasium's own API checker (``gymnasium.utils.env_checker.check_env``) on a fresh, unwrapped
     instance: failed when it raises, passed (with its warnings, if any) otherwise."""
     from gymnasium.utils.env_checker import check_env as gym_check_env
+
     name = "gymnasium check_env"
     try:
         with warnings.catch_warnings():

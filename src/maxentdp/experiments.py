@@ -63,21 +63,24 @@ def resolve(name_or_path: str) -> Path:
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
-            raise ConfigError(f"Experiment file {p} does not exist. Give the path of a TOML file, or the name of a "
-                              f"shipped experiment ({', '.join(shipped())}; `maxentdp sweep --list`).")
+            raise ConfigError(
+                f"Experiment file {p} does not exist. Give the path of a TOML file, or the name of a "
+                f"shipped experiment ({', '.join(shipped())}; `maxentdp sweep --list`)."
+            )
         return p
     ships = shipped()
     if name_or_path not in ships:
         close = difflib.get_close_matches(name_or_path, list(ships), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"Unknown experiment {name_or_path!r}.{hint} Shipped experiments: {', '.join(ships)} "
-                          "(`maxentdp sweep --list`); or give the path of your own .toml file.")
+        raise ConfigError(
+            f"Unknown experiment {name_or_path!r}.{hint} Shipped experiments: {', '.join(ships)} "
+            "(`maxentdp sweep --list`); or give the path of your own .toml file."
+        )
     return ships[name_or_path]
 
 
 def _fail(path: Path, what: str) -> None:
-    raise ConfigError(f"{path}: {what} See the commented example `maxentdp sweep --show seed-table1` for the "
-                      "format.")
+    raise ConfigError(f"{path}: {what} See the commented example `maxentdp sweep --show seed-table1` for the format.")
 
 
 def _check_options(path: Path, where: str, opts) -> dict:
@@ -88,8 +91,11 @@ def _check_options(path: Path, where: str, opts) -> dict:
         if k not in fields:
             close = difflib.get_close_matches(k, list(fields), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            what = ("is set by the grid (envs, seeds, steps, preset at the top level)" if k in _NOT_OPTIONS
-                    else "is not a `maxentdp train` option" + hint)
+            what = (
+                "is set by the grid (envs, seeds, steps, preset at the top level)"
+                if k in _NOT_OPTIONS
+                else "is not a `maxentdp train` option" + hint
+            )
             _fail(path, f"{where}: {k!r} {what}; options are written with underscores, e.g. auto_alpha = true.")
     return {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
 
@@ -97,8 +103,9 @@ def _check_options(path: Path, where: str, opts) -> dict:
 ORDERS = ("grid", "seed")
 
 
-def load(name_or_path: str, seeds=None, steps: int | None = None, preset: str | None = None,
-         only=None, order: str = "grid") -> Experiment:
+def load(
+    name_or_path: str, seeds=None, steps: int | None = None, preset: str | None = None, only=None, order: str = "grid"
+) -> Experiment:
     """Read, validate and expand an experiment; overrides for quick looks; ``only`` = ENV[/VARIANT] globs.
 
     ``order`` is the order of the trials: ``grid`` (each task-variant's seeds together, in the file's
@@ -138,8 +145,11 @@ def load(name_or_path: str, seeds=None, steps: int | None = None, preset: str | 
             _fail(path, f"[[grid]] block {i + 1} needs envs = [...] and optionally variants = [...] (nothing else).")
         for e in block["envs"]:
             if not isinstance(e, str) or rundir.env_dirname(e) in ("", ".", ".."):
-                _fail(path, f"[[grid]] block {i + 1}: env {e!r} is not an environment id (it names a directory "
-                            "of the runs, which must stay inside the experiment's directory).")
+                _fail(
+                    path,
+                    f"[[grid]] block {i + 1}: env {e!r} is not an environment id (it names a directory "
+                    "of the runs, which must stay inside the experiment's directory).",
+                )
         names = block.get("variants", list(variants))
         for v in names:
             if v not in variants:
@@ -148,8 +158,10 @@ def load(name_or_path: str, seeds=None, steps: int | None = None, preset: str | 
     if only:
         keep = [(e, v) for e, v in pairs if any(_matches(pat, e, v) for pat in only)]
         if not keep:
-            raise ConfigError(f"--only {' '.join(only)} matches none of {path.stem}'s task/variant pairs, e.g. "
-                              f"{pairs[0][0]}/{pairs[0][1]}. Use ENV, ENV/VARIANT or glob patterns such as '*/rnd'.")
+            raise ConfigError(
+                f"--only {' '.join(only)} matches none of {path.stem}'s task/variant pairs, e.g. "
+                f"{pairs[0][0]}/{pairs[0][1]}. Use ENV, ENV/VARIANT or glob patterns such as '*/rnd'."
+            )
         pairs = keep
     trials = []
     for env, v in pairs:
@@ -181,13 +193,17 @@ def config_changes(cfg: Config) -> dict:
     """The fields of ``cfg`` that differ from its preset's (what a trial's variant and options set), for
     display."""
     base = make_config(cfg.preset)
-    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(Config)
-            if f.name != "preset" and getattr(cfg, f.name) != getattr(base, f.name)}
+    return {
+        f.name: getattr(cfg, f.name)
+        for f in dataclasses.fields(Config)
+        if f.name != "preset" and getattr(cfg, f.name) != getattr(base, f.name)
+    }
 
 
 # --------------------------------------------------------------------------------------------
 # Configuration files: `maxentdp train --config FILE`
 # --------------------------------------------------------------------------------------------
+
 
 def write_config_file(cfg: Config, path: Path) -> None:
     """Write every field of ``cfg`` (preset included) as one JSON object, atomically (`maxentdp train --config`
@@ -198,10 +214,12 @@ def write_config_file(cfg: Config, path: Path) -> None:
 
 
 def _bad_file(path, what: str) -> ConfigError:
-    return ConfigError(f"--config {path}: {what} A configuration file is one JSON object of `maxentdp train` "
-                       "options written with underscores, e.g. {\"env\": \"Hopper-v5\", \"steps\": 100000, "
-                       "\"auto_alpha\": true} (a sweep writes one per trial; a run's config.json also works); "
-                       "options given on the command line override it.")
+    return ConfigError(
+        f"--config {path}: {what} A configuration file is one JSON object of `maxentdp train` "
+        'options written with underscores, e.g. {"env": "Hopper-v5", "steps": 100000, '
+        '"auto_alpha": true} (a sweep writes one per trial; a run\'s config.json also works); '
+        "options given on the command line override it."
+    )
 
 
 def _file_value(path, name: str, tp, v):

@@ -71,7 +71,7 @@ class RMS:
         delta = bm - self.mean
         tot = self.count + bc
         mean = self.mean + delta * bc / tot
-        m2 = self.var * self.count + bv * bc + delta ** 2 * self.count * bc / tot
+        m2 = self.var * self.count + bv * bc + delta**2 * self.count * bc / tot
         return RMS(mean, m2 / tot, tot)
 
 
@@ -79,7 +79,7 @@ class RMS:
 class RNDState:
     predictor: Any
     predictor_opt: Any
-    target: Any          # fixed at initialisation, never updated
+    target: Any  # fixed at initialisation, never updated
     obs_rms: RMS
     bonus_rms: RMS
 
@@ -88,16 +88,16 @@ class RNDState:
 class AgentState:
     """Everything that changes; its field names are the checkpoint format (``agent.msgpack``)."""
 
-    actor: Any            # policy parameters
+    actor: Any  # policy parameters
     actor_opt: Any
-    critic: Any           # ensemble parameters, leading axis E
+    critic: Any  # ensemble parameters, leading axis E
     critic_opt: Any
     critic_target: Any
     log_alpha: jax.Array  # log temperature (fixed unless auto_alpha)
     alpha_opt: Any
     rnd: Optional[RNDState]
     key: jax.Array
-    step: jax.Array       # number of updates done
+    step: jax.Array  # number of updates done
 
 
 def policy_class(algo: str) -> type:
@@ -116,8 +116,9 @@ LAYOUTS = ("auto", "blocked", "flat")
 class Learner:
     """Static description of the learner; its methods are pure functions of :class:`AgentState`."""
 
-    def __init__(self, cfg: Config, obs_dim: int, act_dim: int, layout: str = "auto",
-                 alpha_ref: Optional[float] = None):
+    def __init__(
+        self, cfg: Config, obs_dim: int, act_dim: int, layout: str = "auto", alpha_ref: Optional[float] = None
+    ):
         """``layout`` picks how the hot paths are laid out, never what they compute (tests check both):
         ``"blocked"`` evaluates the log-probability one grid step at a time and QNE in blocks of ~8k
         candidate rows (activations stay in cache) and applies the critics one after the other;
@@ -182,11 +183,13 @@ class Learner:
         n = self.trace_count
         state = jax.eval_shape(self._init, jax.random.PRNGKey(0))
         B, f32 = self.cfg.batch_size, jnp.float32
-        batch = {"obs": jax.ShapeDtypeStruct((B, self.obs_dim), f32),
-                 "action": jax.ShapeDtypeStruct((B, self.act_dim), f32),
-                 "reward": jax.ShapeDtypeStruct((B,), f32),
-                 "next_obs": jax.ShapeDtypeStruct((B, self.obs_dim), f32),
-                 "terminated": jax.ShapeDtypeStruct((B,), f32)}
+        batch = {
+            "obs": jax.ShapeDtypeStruct((B, self.obs_dim), f32),
+            "action": jax.ShapeDtypeStruct((B, self.act_dim), f32),
+            "reward": jax.ShapeDtypeStruct((B,), f32),
+            "next_obs": jax.ShapeDtypeStruct((B, self.obs_dim), f32),
+            "terminated": jax.ShapeDtypeStruct((B,), f32),
+        }
         # a fresh function, so that this trace is not the jitted update's (whose compilations are counted)
         _, m = jax.eval_shape(lambda s, b: self._update(s, b), state, batch)
         self.trace_count = n
@@ -202,12 +205,25 @@ class Learner:
         rnd = None
         if c.rnd:
             pred = nets.rnd_init(kr, self.obs_dim, c.rnd_hidden, c.rnd_embed)
-            rnd = RNDState(pred, self.rnd_tx.init(pred), nets.rnd_init(kt, self.obs_dim, c.rnd_hidden, c.rnd_embed),
-                           RMS.create((self.obs_dim,)), RMS.create())
-        return AgentState(actor=actor, actor_opt=self.actor_tx.init(actor), critic=critic,
-                          critic_opt=self.critic_tx.init(critic), critic_target=critic, log_alpha=log_alpha,
-                          alpha_opt=self.alpha_tx.init(log_alpha), rnd=rnd, key=key,
-                          step=jnp.zeros((), jnp.int32))
+            rnd = RNDState(
+                pred,
+                self.rnd_tx.init(pred),
+                nets.rnd_init(kt, self.obs_dim, c.rnd_hidden, c.rnd_embed),
+                RMS.create((self.obs_dim,)),
+                RMS.create(),
+            )
+        return AgentState(
+            actor=actor,
+            actor_opt=self.actor_tx.init(actor),
+            critic=critic,
+            critic_opt=self.critic_tx.init(critic),
+            critic_target=critic,
+            log_alpha=log_alpha,
+            alpha_opt=self.alpha_tx.init(log_alpha),
+            rnd=rnd,
+            key=key,
+            step=jnp.zeros((), jnp.int32),
+        )
 
     def q_reduce(self, qs, key):
         """The ensemble rule of the critic target: min over a random subset of ``critic_subset`` critics."""
@@ -231,8 +247,15 @@ class Learner:
         bonus = raw / jnp.sqrt(bonus_rms.var + 1e-8) if c.rnd_norm == "std" else raw
         upd, opt = self.rnd_tx.update(grads, rs.predictor_opt, rs.predictor)
         new = RNDState(optax.apply_updates(rs.predictor, upd), opt, rs.target, obs_rms, bonus_rms)
-        return new, bonus, {"explore/rnd_bonus": c.rnd_coef * bonus.mean(), "explore/rnd_bonus_raw": raw.mean(),
-                            "explore/rnd_loss": loss}
+        return (
+            new,
+            bonus,
+            {
+                "explore/rnd_bonus": c.rnd_coef * bonus.mean(),
+                "explore/rnd_bonus_raw": raw.mean(),
+                "explore/rnd_loss": loss,
+            },
+        )
 
     def _update(self, st: AgentState, batch: dict):
         """One gradient step of every component on one replay batch: RND, critics, actor, temperature.
@@ -258,11 +281,10 @@ class Learner:
             a_next = pi.sample(st.actor, nobs, k_next)
             logp = jnp.zeros(nobs.shape[:-1])
         q_next = self.q_reduce(nets.critic_apply_factored(st.critic_target, nobs, a_next, self.loop_critics), k_sub)
-        y = jax.lax.stop_gradient(soft_target(rew, batch["terminated"], q_next, logp, alpha, c.gamma,
-                                              c.entropy_backup))
+        y = jax.lax.stop_gradient(soft_target(rew, batch["terminated"], q_next, logp, alpha, c.gamma, c.entropy_backup))
 
         def critic_loss(p):
-            q = nets.critic_apply_factored(p, obs, act, self.loop_critics)               # (E, B)
+            q = nets.critic_apply_factored(p, obs, act, self.loop_critics)  # (E, B)
             return jnp.sum(jnp.mean((q - y) ** 2, axis=-1)), q
 
         (closs, q), cgrad = jax.value_and_grad(critic_loss, has_aux=True)(st.critic)
@@ -285,22 +307,33 @@ class Learner:
 
         target = optax.incremental_update(critic, st.critic_target, c.tau)
 
-        m = OrderedDict({
-            "train/critic_loss": closs / c.critics,
-            "train/actor_loss": aloss,
-            "train/q_mean": q.mean(),
-            "train/target_mean": y.mean(),
-            "train/logp_next": logp.mean(),
-            "train/entropy": -logp.mean(),
-            **policy_m,
-            "temperature/alpha": alpha,
-            "temperature/alpha_ratio": alpha / self.alpha_ref,
-            **alpha_m,
-            **rnd_m,
-        })
-        new = AgentState(actor=actor, actor_opt=actor_opt, critic=critic, critic_opt=critic_opt,
-                         critic_target=target, log_alpha=log_alpha, alpha_opt=alpha_opt, rnd=rnd, key=key,
-                         step=st.step + 1)
+        m = OrderedDict(
+            {
+                "train/critic_loss": closs / c.critics,
+                "train/actor_loss": aloss,
+                "train/q_mean": q.mean(),
+                "train/target_mean": y.mean(),
+                "train/logp_next": logp.mean(),
+                "train/entropy": -logp.mean(),
+                **policy_m,
+                "temperature/alpha": alpha,
+                "temperature/alpha_ratio": alpha / self.alpha_ref,
+                **alpha_m,
+                **rnd_m,
+            }
+        )
+        new = AgentState(
+            actor=actor,
+            actor_opt=actor_opt,
+            critic=critic,
+            critic_opt=critic_opt,
+            critic_target=target,
+            log_alpha=log_alpha,
+            alpha_opt=alpha_opt,
+            rnd=rnd,
+            key=key,
+            step=st.step + 1,
+        )
         # One flag for the host: every loss and every new parameter finite (checked after each update).
         m["ok"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in m.values()])) & self._all_finite(new)
         return new, m
@@ -319,8 +352,8 @@ class Learner:
         if c.ucb_coef > 0:
             M = c.ucb_candidates
             o = jnp.broadcast_to(obs, (M, obs.shape[-1]))
-            a = self.policy.sample(st.actor, o, k)                                          # (M, d)
-            qs = nets.critic_apply_factored(st.critic, o, a)                              # (E, M)
+            a = self.policy.sample(st.actor, o, k)  # (M, d)
+            qs = nets.critic_apply_factored(st.critic, o, a)  # (E, M)
             i, sd = ucb_select(qs, c.ucb_coef)
             return st, a[i], {"explore/ucb_bonus": c.ucb_coef * sd[i], "explore/q_std": sd.mean()}
         return st, self.policy.sample(st.actor, obs[None], k)[0], {}

@@ -28,6 +28,7 @@ class MetricsLogger:
         self.mirror = None  # e.g. tracking.WandbRun: gets every row (log) and video (video) too
         if tensorboard:
             from tensorboardX import SummaryWriter
+
             kw = {"purge_step": resume_step + 1} if resume_step is not None else {}
             self.tb = SummaryWriter(logdir=str(Path(run_dir) / "tb"), flush_secs=30, **kw)
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -121,6 +121,7 @@ def mlp_apply(layers: list, x, act, activate_final: bool = False):
 # Noise-prediction network
 # --------------------------------------------------------------------------------------------
 
+
 def noise_init(key, obs_dim: int, act_dim: int, hidden=(256, 256), time_hidden=(128, 128), fourier=64) -> dict:
     kf, kt, km = jax.random.split(key, 3)
     temb = time_hidden[-1]
@@ -146,16 +147,21 @@ def noise_apply(params: dict, obs, a_t, logsnr):
     """
     temb = time_embedding(params, logsnr)
     shape = jnp.broadcast_shapes(obs.shape[:-1], a_t.shape[:-1], temb.shape[:-1])
-    x = jnp.concatenate([jnp.broadcast_to(a_t, shape + a_t.shape[-1:]),
-                         jnp.broadcast_to(obs, shape + obs.shape[-1:]),
-                         jnp.broadcast_to(temb, shape + temb.shape[-1:])], axis=-1)
+    x = jnp.concatenate(
+        [
+            jnp.broadcast_to(a_t, shape + a_t.shape[-1:]),
+            jnp.broadcast_to(obs, shape + obs.shape[-1:]),
+            jnp.broadcast_to(temb, shape + temb.shape[-1:]),
+        ],
+        axis=-1,
+    )
     return mlp_apply(params["main"], x, mish)
 
 
 def _split_first(params: dict, act_dim: int):
     w = params["main"][0]["kernel"]
     obs_dim = w.shape[0] - act_dim - params["time"][-1]["kernel"].shape[1]
-    return w[:act_dim], w[act_dim:act_dim + obs_dim], w[act_dim + obs_dim:]
+    return w[:act_dim], w[act_dim : act_dim + obs_dim], w[act_dim + obs_dim :]
 
 
 def noise_obs_features(params: dict, obs, act_dim: int):
@@ -188,6 +194,7 @@ def noise_apply_factored(params: dict, obs, a_t, logsnr):
 # Critic ensemble
 # --------------------------------------------------------------------------------------------
 
+
 def critic_init(key, n: int, obs_dim: int, act_dim: int, hidden=(256, 256)) -> list:
     """E critics stacked on a leading axis of every leaf."""
     return jax.vmap(lambda k: mlp_init(k, (obs_dim + act_dim, *hidden, 1)))(jax.random.split(key, n))
@@ -198,8 +205,9 @@ def critic_apply(params: list, obs, act):
 
     def one(p):
         shape = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
-        x = jnp.concatenate([jnp.broadcast_to(obs, shape + obs.shape[-1:]),
-                             jnp.broadcast_to(act, shape + act.shape[-1:])], axis=-1)
+        x = jnp.concatenate(
+            [jnp.broadcast_to(obs, shape + obs.shape[-1:]), jnp.broadcast_to(act, shape + act.shape[-1:])], axis=-1
+        )
         return mlp_apply(p, x, jax.nn.relu)[..., 0]
 
     return jax.vmap(one)(params)
@@ -228,7 +236,7 @@ def critic_head(params: list, h0, act, loop: bool = False):
     if not loop:
         return jax.vmap(one)(params, h0)
     members = jax.tree_util.tree_leaves(params)[0].shape[0]
-    return jnp.stack([one(jax.tree_util.tree_map(lambda x: x[j], params), h0[j]) for j in range(members)])
+    return jnp.stack([one(jax.tree_util.tree_map(lambda x, j=j: x[j], params), h0[j]) for j in range(members)])
 
 
 def critic_apply_factored(params: list, obs, act, loop: bool = False):
@@ -251,6 +259,7 @@ def q_min_subset(qs, key, subset: int):
 # --------------------------------------------------------------------------------------------
 # RND
 # --------------------------------------------------------------------------------------------
+
 
 def rnd_init(key, obs_dim: int, hidden, embed: int) -> list:
     return mlp_init(key, (obs_dim, *hidden, embed))

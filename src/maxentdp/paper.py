@@ -16,7 +16,7 @@ else:  # pragma: no cover
 DATA_FILE = Path(__file__).resolve().parent / "data" / "paper.toml"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _data() -> dict:
     with open(DATA_FILE, "rb") as f:
         return tomllib.load(f)

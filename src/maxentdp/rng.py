@@ -36,7 +36,7 @@ def bits(key, shape) -> jax.Array:
     """uint32 random bits of ``shape``: Threefry-2x32 of the counter 0 .. n-1."""
     shape = tuple(shape)
     n = math.prod(shape)
-    if n >= 2 ** 32:
+    if n >= 2**32:
         raise ValueError(f"maxentdp.rng draws fewer than 2**32 numbers at once, not {n}")
     k = _key_data(key)
     return threefry_2x32((k[0], k[1]), lax.iota(np.uint32, n)).reshape(shape)

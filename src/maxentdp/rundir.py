@@ -30,27 +30,28 @@ import numpy as np
 
 from .errors import RunDirError
 
-CONFIG_FILE = "config.json"        # marks a run directory (written by `maxentdp train`)
-METRICS_FILE = "metrics.csv"       # one row per logged step (logger.MetricsLogger)
-TRIAL_FILE = "trial.json"          # written by a sweep next to config.json
-SEEDS_FILE = "seeds.json"          # marks the parent of a `--seeds` run
+CONFIG_FILE = "config.json"  # marks a run directory (written by `maxentdp train`)
+METRICS_FILE = "metrics.csv"  # one row per logged step (logger.MetricsLogger)
+TRIAL_FILE = "trial.json"  # written by a sweep next to config.json
+SEEDS_FILE = "seeds.json"  # marks the parent of a `--seeds` run
 CHECKPOINTS_DIR = "checkpoints"
 LOCK_FILE = ".lock"
-WALL_FILE = "wall.csv"             # step,wall_s of every evaluation (wall clock: not in metrics.csv)
-TMP_PREFIX = ".tmp-"               # temporary files and directories of atomic writes
-BACKUP_INFIX = ".old-"             # `train --overwrite` renames an old run directory to <dir>.old-<timestamp>
+WALL_FILE = "wall.csv"  # step,wall_s of every evaluation (wall clock: not in metrics.csv)
+TMP_PREFIX = ".tmp-"  # temporary files and directories of atomic writes
+BACKUP_INFIX = ".old-"  # `train --overwrite` renames an old run directory to <dir>.old-<timestamp>
 
 # A sweep's experiment directory RUNS_DIR/<experiment>/
 EXPERIMENT_COPY = "experiment.toml"  # the experiment file the trials were run from
-SWEEP_FILE = "sweep.json"            # the status of every trial
-LOGS_DIR = "logs"                    # one log per trial (or per group of seeds)
-CONFIGS_DIR = "configs"              # one `train --config` file per trial (or per group of seeds)
-STOP_FILE = ".stop"                  # in LOGS_DIR: running Ray trials stop (checkpoint) when it appears
+SWEEP_FILE = "sweep.json"  # the status of every trial
+LOGS_DIR = "logs"  # one log per trial (or per group of seeds)
+CONFIGS_DIR = "configs"  # one `train --config` file per trial (or per group of seeds)
+STOP_FILE = ".stop"  # in LOGS_DIR: running Ray trials stop (checkpoint) when it appears
 
 
 # --------------------------------------------------------------------------------------------
 # Layout
 # --------------------------------------------------------------------------------------------
+
 
 def env_dirname(env_id: str) -> str:
     """The directory-name form of an environment id: ``/`` and ``:`` become ``_`` (``Hopper-v5`` stays)."""
@@ -117,13 +118,16 @@ def seed_group(run_dir: Path) -> list[int] | None:
     try:
         return [int(s) for s in json.loads(path.read_text())["seeds"]]
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise RunDirError(f"{path} is unreadable ({type(e).__name__}); it lists the seeds of a multi-seed run. "
-                          f"Resume the seeds one by one with `maxentdp train --resume {run_dir}/seed<k>`.") from None
+        raise RunDirError(
+            f"{path} is unreadable ({type(e).__name__}); it lists the seeds of a multi-seed run. "
+            f"Resume the seeds one by one with `maxentdp train --resume {run_dir}/seed<k>`."
+        ) from None
 
 
 # --------------------------------------------------------------------------------------------
 # Reading (never locks: only complete files are read, and torn last lines are skipped)
 # --------------------------------------------------------------------------------------------
+
 
 def read_metrics(run_dir: Path) -> dict:
     """A run's ``metrics.csv`` as ``{column: (steps, values)}`` with empty and non-finite cells dropped.
@@ -180,11 +184,14 @@ def read_wall(run_dir: Path) -> dict[int, float]:
 # One writer per directory
 # --------------------------------------------------------------------------------------------
 
+
 def _busy(run_dir: Path, pid: str) -> RunDirError:
     who = f"process {pid}" if pid else "another process"
-    return RunDirError(f"{run_dir} is being written by {who} (it holds {run_dir / LOCK_FILE}); a run directory has "
-                       "one writer. Wait for it to finish, stop it (SIGTERM or Ctrl-C: it checkpoints first), or "
-                       "choose another --run-dir. `maxentdp eval` and `maxentdp report` can read it meanwhile.")
+    return RunDirError(
+        f"{run_dir} is being written by {who} (it holds {run_dir / LOCK_FILE}); a run directory has "
+        "one writer. Wait for it to finish, stop it (SIGTERM or Ctrl-C: it checkpoints first), or "
+        "choose another --run-dir. `maxentdp eval` and `maxentdp report` can read it meanwhile."
+    )
 
 
 def _read_pid(fd: int) -> str:
@@ -226,13 +233,15 @@ class RunDirLock:
         self.run_dir = Path(run_dir)
         self.fd: int | None = None
 
-    def acquire(self) -> "RunDirLock":
+    def acquire(self) -> RunDirLock:
         """Take the lock (the directory must exist) or raise RunDirError naming the holder's PID."""
         try:
             fd = os.open(self.run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as e:
-            raise RunDirError(f"Cannot lock the run directory {self.run_dir} ({e.strerror or e}). Check that it is a "
-                              "writable directory, or choose another --run-dir.") from None
+            raise RunDirError(
+                f"Cannot lock the run directory {self.run_dir} ({e.strerror or e}). Check that it is a "
+                "writable directory, or choose another --run-dir."
+            ) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -241,8 +250,10 @@ class RunDirLock:
             raise _busy(self.run_dir, pid) from None
         except OSError as e:
             os.close(fd)
-            raise RunDirError(f"Cannot lock the run directory {self.run_dir} ({e.strerror or e}); the file system "
-                              "may not support locks. Choose a --run-dir on a local or NFS file system.") from None
+            raise RunDirError(
+                f"Cannot lock the run directory {self.run_dir} ({e.strerror or e}); the file system "
+                "may not support locks. Choose a --run-dir on a local or NFS file system."
+            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self.fd = fd
@@ -270,8 +281,10 @@ def _mkdir(run_dir: Path) -> None:
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise RunDirError(f"Cannot create the run directory {run_dir} ({e.strerror or e}). Choose a --run-dir in a "
-                          "writable directory.") from None
+        raise RunDirError(
+            f"Cannot create the run directory {run_dir} ({e.strerror or e}). Choose a --run-dir in a "
+            "writable directory."
+        ) from None
 
 
 def claim_new(run_dir: Path, overwrite: bool) -> list[RunDirLock]:
@@ -287,20 +300,25 @@ def claim_new(run_dir: Path, overwrite: bool) -> list[RunDirLock]:
     if not run_dir.exists():
         above = next((p for p in run_dir.parents if p.exists()), None)
         if above is not None and not above.is_dir():
-            raise RunDirError(f"Cannot create the run directory {run_dir}: {above} is a file. Choose another "
-                              "--run-dir.")
+            raise RunDirError(
+                f"Cannot create the run directory {run_dir}: {above} is a file. Choose another --run-dir."
+            )
     if run_dir.is_dir() and not is_empty(run_dir):
         held = [run_dir, *(p.parent for p in run_dir.glob(f"*/{LOCK_FILE}"))]  # itself, and the seeds of --seeds
         for d in held:
             check_free(d)
         if not overwrite:
-            raise RunDirError(f"Run directory {run_dir} already exists and is not empty. Continue it with "
-                              f"`maxentdp train --resume {run_dir}`, choose another --run-dir, or pass --overwrite "
-                              "to move the old one aside (it is renamed, not deleted).")
+            raise RunDirError(
+                f"Run directory {run_dir} already exists and is not empty. Continue it with "
+                f"`maxentdp train --resume {run_dir}`, choose another --run-dir, or pass --overwrite "
+                "to move the old one aside (it is renamed, not deleted)."
+            )
         here = Path.cwd().resolve()
         if here == run_dir.resolve() or run_dir.resolve() in here.parents:
-            raise RunDirError(f"--overwrite cannot move aside {run_dir}: it is (or contains) the current directory. "
-                              "Pass a --run-dir below it, or run from elsewhere.")
+            raise RunDirError(
+                f"--overwrite cannot move aside {run_dir}: it is (or contains) the current directory. "
+                "Pass a --run-dir below it, or run from elsewhere."
+            )
         backup = run_dir.with_name(f"{run_dir.name}{BACKUP_INFIX}{time.strftime('%Y%m%d-%H%M%S')}")
         try:
             for d in held:  # held (inside the backup) until the new directory is locked
@@ -311,16 +329,20 @@ def claim_new(run_dir: Path, overwrite: bool) -> list[RunDirLock]:
                 lk.release()
             if isinstance(e, RunDirError):
                 raise
-            raise RunDirError(f"--overwrite could not move {run_dir} aside to {backup} ({e.strerror or e}). Move or "
-                              "remove it yourself, or choose another --run-dir.") from None
+            raise RunDirError(
+                f"--overwrite could not move {run_dir} aside to {backup} ({e.strerror or e}). Move or "
+                "remove it yourself, or choose another --run-dir."
+            ) from None
         print(f"moved the existing {run_dir} to {backup}", file=sys.stderr)
     try:
         _mkdir(run_dir)
         new = RunDirLock(run_dir).acquire()
         if not is_empty(run_dir):  # another process created it between the check and the lock
             new.release()
-            raise RunDirError(f"Run directory {run_dir} was created by another process while this one started. "
-                              "Choose another --run-dir.")
+            raise RunDirError(
+                f"Run directory {run_dir} was created by another process while this one started. "
+                "Choose another --run-dir."
+            )
     finally:
         for lk in locks:
             lk.release()

@@ -28,7 +28,7 @@ from .errors import ConfigError, RunDirError
 from .experiments import Experiment, Trial, write_config_file
 from .logger import EVAL_COLUMNS
 
-EXIT_CONFIG = 2          # `maxentdp train` exit status for a user/configuration error (never retried)
+EXIT_CONFIG = 2  # `maxentdp train` exit status for a user/configuration error (never retried)
 
 
 def reached_step(run_dir: Path) -> int:
@@ -69,8 +69,16 @@ def group_command(trials: list[Trial], exp_dir: Path) -> list[str] | None:
     if group_dir.exists() and not rundir.is_empty(group_dir):
         return None
     config = rundir.trial_config(exp_dir, trials[0].env, trials[0].variant)
-    return ["train", "--config", str(config), "--seeds", ",".join(map(str, seeds)), "--run-dir", str(group_dir),
-            "--no-progress"]
+    return [
+        "train",
+        "--config",
+        str(config),
+        "--seeds",
+        ",".join(map(str, seeds)),
+        "--run-dir",
+        str(group_dir),
+        "--no-progress",
+    ]
 
 
 def write_trial_config(unit: list[Trial], exp_dir: Path) -> Path:
@@ -126,6 +134,7 @@ def stop_process(proc: subprocess.Popen, timeout: float = 120.0) -> None:
 
 def stop_on_sigterm() -> None:
     """SIGTERM stops the sweep like Ctrl-C: running trials checkpoint and stop, the status is saved."""
+
     def handler(signum, frame):
         raise KeyboardInterrupt
 
@@ -144,6 +153,7 @@ def _ray_trial(args: list[str], log: str) -> int:
 # ------------------------------------------------------------------------------------------------
 # Backends: submit(trial, cmd, log) -> handle; wait() -> [(handle, exit status)] of finished ones
 # ------------------------------------------------------------------------------------------------
+
 
 class LocalBackend:
     def __init__(self, parallel: int):
@@ -183,8 +193,10 @@ class RayBackend:
         try:
             import ray
         except ImportError:
-            raise ConfigError("--backend ray needs Ray: `pip install 'maxentdp[ray]'` (or `pip install ray`) on "
-                              "this machine and on every node of the cluster.") from None
+            raise ConfigError(
+                "--backend ray needs Ray: `pip install 'maxentdp[ray]'` (or `pip install ray`) on "
+                "this machine and on every node of the cluster."
+            ) from None
         self.ray = ray
         self.started = not ray.is_initialized()
         if self.started:
@@ -237,6 +249,7 @@ class RayBackend:
 
 # ------------------------------------------------------------------------------------------------
 
+
 def trial_progress(run_dir: Path) -> tuple[int, float]:
     """(step of the newest row, newest evaluation return) of a running trial's metrics.csv."""
     try:
@@ -263,8 +276,10 @@ def _save_experiment_copy(exp: Experiment, exp_dir: Path) -> None:
     dst = exp_dir / rundir.EXPERIMENT_COPY
     if dst.exists() and dst.read_text() != text:
         dst = dst.with_name(f"{dst.stem}.{time.strftime('%Y%m%d-%H%M%S')}{dst.suffix}")
-        print(f"note: {exp.path} differs from the copy kept with these runs; this version is saved as {dst.name}",
-              file=sys.stderr)
+        print(
+            f"note: {exp.path} differs from the copy kept with these runs; this version is saved as {dst.name}",
+            file=sys.stderr,
+        )
     if not dst.exists():
         dst.write_text(text)
 
@@ -273,9 +288,19 @@ def _log_path(exp_dir: Path, t: Trial, group: bool = False) -> Path:
     return rundir.trial_log(exp_dir, t.env, t.variant, None if group else t.seed)
 
 
-def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel: int = 1, retries: int = 2,
-              address: str | None = None, cpus: float = 1.0, gpus: float = 0.0, vectorize: bool = False,
-              quiet: bool = False, heartbeat_s: float = 600.0) -> dict:
+def run_sweep(
+    exp: Experiment,
+    runs_dir: Path,
+    backend: str = "local",
+    parallel: int = 1,
+    retries: int = 2,
+    address: str | None = None,
+    cpus: float = 1.0,
+    gpus: float = 0.0,
+    vectorize: bool = False,
+    quiet: bool = False,
+    heartbeat_s: float = 600.0,
+) -> dict:
     """Run every unfinished trial; returns {trial key: record}. Records are also kept in sweep.json.
 
     Each trial's start and end is printed, and every ``heartbeat_s`` seconds one line per running trial
@@ -286,9 +311,11 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
     update; the same run directories), where their state allows (see :func:`group_command`).
     """
     if parallel < 1 or retries < 0 or cpus < 0 or gpus < 0 or not heartbeat_s > 0:
-        raise ConfigError(f"Invalid sweep resources (--parallel={parallel}, --retries={retries}, --cpus-per-trial="
-                          f"{cpus}, --gpus-per-trial={gpus}, --heartbeat={heartbeat_s}): use --parallel >= 1, "
-                          "--heartbeat > 0 and non-negative others.")
+        raise ConfigError(
+            f"Invalid sweep resources (--parallel={parallel}, --retries={retries}, --cpus-per-trial="
+            f"{cpus}, --gpus-per-trial={gpus}, --heartbeat={heartbeat_s}): use --parallel >= 1, "
+            "--heartbeat > 0 and non-negative others."
+        )
     exp_dir = rundir.experiment_dir(runs_dir, exp.name)
     exp_dir.mkdir(parents=True, exist_ok=True)
     _save_experiment_copy(exp, exp_dir)
@@ -297,8 +324,17 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
     todo = []
     for t in exp.trials:
         rd = t.run_dir(exp_dir)
-        rec = {"env": t.env, "variant": t.variant, "seed": t.seed, "steps": t.config.steps, "run_dir": str(rd),
-               "log": str(_log_path(exp_dir, t)), "attempts": 0, "status": "pending", "exit": None}
+        rec = {
+            "env": t.env,
+            "variant": t.variant,
+            "seed": t.seed,
+            "steps": t.config.steps,
+            "run_dir": str(rd),
+            "log": str(_log_path(exp_dir, t)),
+            "attempts": 0,
+            "status": "pending",
+            "exit": None,
+        }
         if reached_step(rd) >= t.config.steps and rundir.is_run_dir(rd):
             rec["status"] = "done (skipped)"
             rec["final_eval"] = final_eval(rd)
@@ -307,8 +343,10 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
         records[t.key] = rec
 
     def save_status():
-        _write_json(status_path, {"experiment": exp.name, "file": str(exp.path), "updated": time.strftime("%F %T"),
-                                  "trials": records})
+        _write_json(
+            status_path,
+            {"experiment": exp.name, "file": str(exp.path), "updated": time.strftime("%F %T"), "trials": records},
+        )
 
     # units of work: one trial each, or (vectorize) the unfinished seeds of one task-variant together
     queue = [[t] for t in todo]
@@ -319,9 +357,12 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
         queue = list(groups.values())
     save_status()
     if not quiet:
-        print(f"sweep {exp.name}: {len(exp.trials)} trials, {len(exp.trials) - len(todo)} already done, "
-              f"{len(todo)} to run ({backend}{f', {parallel} at a time' if backend == 'local' else ''}"
-              f"{', seeds vectorised' if vectorize else ''}); logs in {exp_dir / rundir.LOGS_DIR}", file=sys.stderr)
+        print(
+            f"sweep {exp.name}: {len(exp.trials)} trials, {len(exp.trials) - len(todo)} already done, "
+            f"{len(todo)} to run ({backend}{f', {parallel} at a time' if backend == 'local' else ''}"
+            f"{', seeds vectorised' if vectorize else ''}); logs in {exp_dir / rundir.LOGS_DIR}",
+            file=sys.stderr,
+        )
     if not todo:
         return records
     be = LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus)
@@ -357,8 +398,11 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
         for unit in running.values():
             for t in unit:
                 step, ev = trial_progress(t.run_dir(exp_dir))
-                print(f"{time.strftime('%H:%M:%S')} running {t.key}: step {step}/{t.config.steps}, last evaluation "
-                      f"{ev:.1f}, {(time.time() - started[t.key]) / 60:.0f} min", file=sys.stderr)
+                print(
+                    f"{time.strftime('%H:%M:%S')} running {t.key}: step {step}/{t.config.steps}, last evaluation "
+                    f"{ev:.1f}, {(time.time() - started[t.key]) / 60:.0f} min",
+                    file=sys.stderr,
+                )
 
     last_beat = time.time()
 
@@ -382,8 +426,16 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
                     rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.time() - started[t.key], 1)
                     rd = Path(rec["run_dir"])
                     if rd.is_dir() and rundir.holder(rd) is None:  # (not into a directory another process writes)
-                        _write_json(rd / rundir.TRIAL_FILE, {"experiment": exp.name, "env": t.env, "variant": t.variant,
-                                                        "seed": t.seed, "steps": t.config.steps})
+                        _write_json(
+                            rd / rundir.TRIAL_FILE,
+                            {
+                                "experiment": exp.name,
+                                "env": t.env,
+                                "variant": t.variant,
+                                "seed": t.seed,
+                                "steps": t.config.steps,
+                            },
+                        )
                     if rc == 0 and reached_step(rd) >= t.config.steps:
                         rec["status"] = "done"
                         rec["final_eval"] = final_eval(rd)
@@ -395,8 +447,11 @@ def run_sweep(exp: Experiment, runs_dir: Path, backend: str = "local", parallel:
                     else:
                         rec["status"] = "failed"
                     if not quiet:
-                        print(f"[{sum(r['status'].startswith('done') for r in records.values())}/{len(records)}] "
-                              f"{t.key}: {rec['status']} (exit {rc}, attempt {rec['attempts']})", file=sys.stderr)
+                        print(
+                            f"[{sum(r['status'].startswith('done') for r in records.values())}/{len(records)}] "
+                            f"{t.key}: {rec['status']} (exit {rc}, attempt {rec['attempts']})",
+                            file=sys.stderr,
+                        )
                 if retry:
                     queue.append(retry)
                 save_status()
@@ -415,8 +470,15 @@ def summary_table(records: dict) -> str:
     rows = [("trial", "status", "attempts", "final eval", "wall s")]
     for key, r in records.items():
         fe = r.get("final_eval")
-        rows.append((key, r["status"], str(r["attempts"]), "" if fe is None else f"{fe:.1f}",
-                     "" if "wall_s" not in r else f"{r['wall_s']:.0f}"))
+        rows.append(
+            (
+                key,
+                r["status"],
+                str(r["attempts"]),
+                "" if fe is None else f"{fe:.1f}",
+                "" if "wall_s" not in r else f"{r['wall_s']:.0f}",
+            )
+        )
     widths = [max(len(row[i]) for row in rows) for i in range(5)]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows)
 

@@ -26,10 +26,12 @@ def require_wandb():
     try:
         import wandb
     except ImportError:
-        raise ConfigError(f"--wandb mirrors the run to Weights & Biases, whose client is not installed here. "
-                          f"Install it with `{INSTALL}` (or `pip install wandb`), then log in with `wandb login` "
-                          "or set WANDB_MODE=offline to keep the run on this machine, and rerun. Nothing was "
-                          "written.") from None
+        raise ConfigError(
+            f"--wandb mirrors the run to Weights & Biases, whose client is not installed here. "
+            f"Install it with `{INSTALL}` (or `pip install wandb`), then log in with `wandb login` "
+            "or set WANDB_MODE=offline to keep the run on this machine, and rerun. Nothing was "
+            "written."
+        ) from None
     return wandb
 
 
@@ -57,14 +59,23 @@ class WandbRun:
                 run_id = None
         try:
             self.run = wandb.init(
-                project=cfg.wandb_project, group=group, name=run_name(run_dir), dir=str(run_dir),
-                config={**cfg.to_dict(), **(info or {})}, id=run_id, resume="allow" if run_id else None,
-                reinit="create_new", settings=wandb.Settings(console="off"))
+                project=cfg.wandb_project,
+                group=group,
+                name=run_name(run_dir),
+                dir=str(run_dir),
+                config={**cfg.to_dict(), **(info or {})},
+                id=run_id,
+                resume="allow" if run_id else None,
+                reinit="create_new",
+                settings=wandb.Settings(console="off"),
+            )
         except Exception as e:
-            raise ConfigError(f"Weights & Biases could not start a run ({type(e).__name__}: {e}). Log in with "
-                              "`wandb login`, or set WANDB_MODE=offline to record the run on this machine and "
-                              f"upload it later with `wandb sync {run_dir}/wandb/offline-run-*`; or leave out "
-                              f"--wandb (resume with `maxentdp train --resume {run_dir} --no-wandb`).") from None
+            raise ConfigError(
+                f"Weights & Biases could not start a run ({type(e).__name__}: {e}). Log in with "
+                "`wandb login`, or set WANDB_MODE=offline to record the run on this machine and "
+                f"upload it later with `wandb sync {run_dir}/wandb/offline-run-*`; or leave out "
+                f"--wandb (resume with `maxentdp train --resume {run_dir} --no-wandb`)."
+            ) from None
         self.run.define_metric("step")
         self.run.define_metric("*", step_metric="step")
         id_path.write_text(json.dumps({"id": self.run.id, "project": cfg.wandb_project, "group": group}, indent=1))

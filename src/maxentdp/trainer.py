@@ -12,8 +12,6 @@ import csv
 import dataclasses
 import json
 import math
-import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -25,10 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import __version__
+from . import __version__, envs, rundir
 from . import checkpoint as ckpt
-from . import envs
-from . import rundir
 from .config import MAX_SEED, RESUME_SAFE, Config, reference_temperature, structural_fields, validate
 from .errors import CheckpointError, ConfigError, EnvError, EnvFailure, NonFiniteError, RunDirError
 from .learner import AgentState, Learner
@@ -77,26 +73,33 @@ def git_commit() -> dict:
 # Run directories
 # --------------------------------------------------------------------------------------------
 
+
 def read_run_config(run_dir: Path) -> Config:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise RunDirError(f"Run directory {run_dir} does not exist. Check the path, or start a new run with "
-                          "`maxentdp train --run-dir <dir>` (without --resume).")
+        raise RunDirError(
+            f"Run directory {run_dir} does not exist. Check the path, or start a new run with "
+            "`maxentdp train --run-dir <dir>` (without --resume)."
+        )
     path = run_dir / RUN_MARKER
     try:
         saved = json.loads(path.read_text())
         cfg = Config.from_dict(saved["config"])
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise RunDirError(f"{run_dir} is not a maxentdp run directory ({path.name} is missing or unreadable: "
-                          f"{type(e).__name__}). Point --resume at a directory written by `maxentdp train`.") from None
+        raise RunDirError(
+            f"{run_dir} is not a maxentdp run directory ({path.name} is missing or unreadable: "
+            f"{type(e).__name__}). Point --resume at a directory written by `maxentdp train`."
+        ) from None
     try:
         validate(cfg)
     except (ConfigError, TypeError, ValueError) as e:
         field = getattr(e, "field", None)
-        what = (f"an invalid {field} = {getattr(cfg, field)!r}" if field else f"an invalid configuration ({e})")
-        raise RunDirError(f"{path} holds {what}: the file was edited or damaged (no option given on this command "
-                          "line is the cause). Restore the value the run was started with (each checkpoint's "
-                          "meta.json records the configuration it used), or start a new run.") from None
+        what = f"an invalid {field} = {getattr(cfg, field)!r}" if field else f"an invalid configuration ({e})"
+        raise RunDirError(
+            f"{path} holds {what}: the file was edited or damaged (no option given on this command "
+            "line is the cause). Restore the value the run was started with (each checkpoint's "
+            "meta.json records the configuration it used), or start a new run."
+        ) from None
     return cfg
 
 
@@ -106,15 +109,16 @@ def saved_steps(run_dir: Path) -> int:
 
 def merge_resume_config(saved: Config, overrides: dict) -> Config:
     """Apply the options given with --resume; refuse changes of anything but the safe ones."""
-    diffs = {k: (getattr(saved, k), v) for k, v in overrides.items()
-             if k != "preset" and getattr(saved, k) != v}
+    diffs = {k: (getattr(saved, k), v) for k, v in overrides.items() if k != "preset" and getattr(saved, k) != v}
     refused = {k: d for k, d in diffs.items() if k not in RESUME_SAFE}
     if refused:
         lines = "; ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in refused.items())
         kind = "structural " if any(k in structural_fields() for k in refused) else ""
-        raise RunDirError(f"--resume cannot change {kind}settings of an existing run ({lines}). A resumed run "
-                          f"continues the same experiment; only {', '.join(RESUME_SAFE)} may change. Start a new "
-                          "run directory for a different configuration.")
+        raise RunDirError(
+            f"--resume cannot change {kind}settings of an existing run ({lines}). A resumed run "
+            f"continues the same experiment; only {', '.join(RESUME_SAFE)} may change. Start a new "
+            "run directory for a different configuration."
+        )
     return dataclasses.replace(saved, **{k: v for k, (_, v) in diffs.items()})
 
 
@@ -147,6 +151,7 @@ def _lock_run_dirs(resume: bool, overwrite: bool, parent: Path | None, dirs: lis
 # Training
 # --------------------------------------------------------------------------------------------
 
+
 def _nonfinite_report(m: dict, state: AgentState) -> str:
     bad = [k for k, v in m.items() if k != "ok" and not np.all(np.isfinite(np.asarray(v)))]
     for path, leaf in jax.tree_util.tree_leaves_with_path(state):
@@ -160,8 +165,9 @@ def _nonfinite_report(m: dict, state: AgentState) -> str:
     return ", ".join(bad[:8]) or "an unknown quantity"
 
 
-def evaluate(agent: Learner, state: AgentState, env, episodes: int, seed: int, step: int,
-             on_frame=None, should_stop=None) -> tuple[float, float, float] | None:
+def evaluate(
+    agent: Learner, state: AgentState, env, episodes: int, seed: int, step: int, on_frame=None, should_stop=None
+) -> tuple[float, float, float] | None:
     """``episodes`` episodes with best-of-C actions (docs/algorithm.md §10); fixed seeds: never perturbs training.
 
     ``on_frame(env, episode, return so far, length)`` is called after each reset and step (videos).
@@ -205,8 +211,10 @@ SEED_GROUP_MARKER = rundir.SEEDS_FILE
 def parse_seeds(seeds) -> list[int]:
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
-        raise ConfigError(f"Invalid --seeds={','.join(map(str, seeds))}: give distinct integers from 0 to {MAX_SEED}, "
-                          "such as --seeds 0,1,2,3,4.")
+        raise ConfigError(
+            f"Invalid --seeds={','.join(map(str, seeds))}: give distinct integers from 0 to {MAX_SEED}, "
+            "such as --seeds 0,1,2,3,4."
+        )
     return seeds
 
 
@@ -214,23 +222,24 @@ def parse_seeds(seeds) -> list[int]:
 # One seed's host side
 # --------------------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass
 class HostCounters:
     """One seed's host-side counters: the checkpoint's ``meta.json["host"]``, under the same keys, in the same
     order, since checkpoint format 1 (:meth:`to_meta`, :meth:`from_meta`)."""
 
-    t: int = 0                              # environment steps taken
-    episodes: int = 0                       # episodes finished
-    ep_return: float = 0.0                  # of the episode under way
+    t: int = 0  # environment steps taken
+    episodes: int = 0  # episodes finished
+    ep_return: float = 0.0  # of the episode under way
     ep_length: int = 0
-    last_ep_return: float = math.nan        # of the last finished episode (NaN before the first ends)
-    last_ep_length: float = math.nan        # an int once an episode has ended
-    last_eval: float = math.nan             # the last evaluation's mean return
-    ucb_sum: float = 0.0                    # UCB bonus and ensemble std of the acting steps since the last row
+    last_ep_return: float = math.nan  # of the last finished episode (NaN before the first ends)
+    last_ep_length: float = math.nan  # an int once an episode has ended
+    last_eval: float = math.nan  # the last evaluation's mean return
+    ucb_sum: float = 0.0  # UCB bonus and ensemble std of the acting steps since the last row
     qstd_sum: float = 0.0
     ucb_n: int = 0
-    wall_s: float = 0.0                     # training wall time, summed over the processes that trained it
-    eval_pending: int | None = None         # the step of an evaluation that a signal abandoned (saved if set)
+    wall_s: float = 0.0  # training wall time, summed over the processes that trained it
+    eval_pending: int | None = None  # the step of an evaluation that a signal abandoned (saved if set)
 
     def to_meta(self) -> dict:
         """The dict saved as ``meta.json["host"]`` (``eval_pending`` only when set)."""
@@ -240,19 +249,20 @@ class HostCounters:
         return out
 
     @classmethod
-    def from_meta(cls, host: dict) -> "HostCounters":
+    def from_meta(cls, host: dict) -> HostCounters:
         """Counters of a saved ``meta.json["host"]``; a key that an older checkpoint lacks keeps its default
         (format 1 before ``wall_s``: 0)."""
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in host.items() if k in names})
 
-    def copy(self) -> "HostCounters":
+    def copy(self) -> HostCounters:
         return dataclasses.replace(self)
 
 
 @dataclasses.dataclass
 class _Seat:
     """One seed's host side: its environments, replay, host RNG, counters, logger and run directory."""
+
     given: Config
     cfg: Config
     run_dir: Path
@@ -296,36 +306,57 @@ def _open_seat(given: Config, run_dir: Path) -> _Seat:
         obs, _ = env.reset(seed=cfg.seed)
     except Exception as e:
         env.close()
-        raise EnvError(f"Environment {cfg.env!r} raised {type(e).__name__} in its first reset(seed={cfg.seed}): "
-                       f"{e}. Nothing was written. Fix the environment; `maxentdp check-env {cfg.env}` tests its "
-                       "reset and step before a run.") from None
+        raise EnvError(
+            f"Environment {cfg.env!r} raised {type(e).__name__} in its first reset(seed={cfg.seed}): "
+            f"{e}. Nothing was written. Fix the environment; `maxentdp check-env {cfg.env}` tests its "
+            "reset and step before a run."
+        ) from None
     eval_env = envs.make_env(cfg.env) if not cfg.video_every else _video().make_render_env(cfg.env)
-    return _Seat(given, cfg, run_dir, env, eval_env, ReplayBuffer(cfg.buffer_size, obs_dim, act_dim),
-                 np.random.default_rng(cfg.seed), HostCounters(), obs)
+    return _Seat(
+        given,
+        cfg,
+        run_dir,
+        env,
+        eval_env,
+        ReplayBuffer(cfg.buffer_size, obs_dim, act_dim),
+        np.random.default_rng(cfg.seed),
+        HostCounters(),
+        obs,
+    )
 
 
 def _resume_seat(seat: _Seat, state_template: AgentState, quiet: bool) -> AgentState:
     cfg = seat.cfg
     meta, state, arrays = ckpt.load_latest(seat.run_dir / rundir.CHECKPOINTS_DIR, state_template)
     if cfg.steps < meta["host"]["t"]:
-        raise ConfigError(f"--steps={cfg.steps} is below the step {meta['host']['t']} the run already reached. "
-                          f"Pass a larger --steps to extend it (or leave --steps out to keep "
-                          f"{saved_steps(seat.run_dir)}).")
+        raise ConfigError(
+            f"--steps={cfg.steps} is below the step {meta['host']['t']} the run already reached. "
+            f"Pass a larger --steps to extend it (or leave --steps out to keep "
+            f"{saved_steps(seat.run_dir)})."
+        )
     seat.h = HostCounters.from_meta(meta["host"])
     seat.rng.bit_generator.state = meta["rng"]
     seat.replay.load_state_arrays(arrays)
     seat.obs = arrays["obs"]
     if not envs.set_state(seat.env, meta["env"], arrays):
-        warnings.warn(f"the checkpoint holds no state of {cfg.env} (it failed mid-step); the resumed run starts a "
-                      "new episode." if envs.supports_state(seat.env) else
-                      f"{cfg.env} does not support saving its state; the resumed run starts a new episode.")
+        warnings.warn(
+            f"the checkpoint holds no state of {cfg.env} (it failed mid-step); the resumed run starts a new episode."
+            if envs.supports_state(seat.env)
+            else f"{cfg.env} does not support saving its state; the resumed run starts a new episode."
+        )
         seat.obs, _ = seat.env.reset(seed=cfg.seed + seat.h.t)
         seat.h.ep_return, seat.h.ep_length = 0.0, 0
     seat.resume_step = seat.h.t
     if not quiet:
-        print(f"{seat.run_dir}: resumed from step {seat.resume_step}" + (
-            " (already complete: nothing to do; pass a larger --steps to extend it)"
-            if cfg.steps == seat.resume_step else ""), file=sys.stderr)
+        print(
+            f"{seat.run_dir}: resumed from step {seat.resume_step}"
+            + (
+                " (already complete: nothing to do; pass a larger --steps to extend it)"
+                if cfg.steps == seat.resume_step
+                else ""
+            ),
+            file=sys.stderr,
+        )
     return state
 
 
@@ -349,9 +380,11 @@ def _env_transition(s: _Seat, action, t: int) -> tuple:
     next_obs = np.asarray(next_obs, np.float32)
     if not (np.all(np.isfinite(next_obs)) and math.isfinite(float(reward))):
         what = "observation" if not np.all(np.isfinite(next_obs)) else "reward"
-        raise NonFiniteError(f"The environment returned a non-finite {what} at step {t + 1}. The run "
-                             "stopped before storing it; fix the environment (or wrap it to sanitise "
-                             "its outputs). The last good checkpoint remains.")
+        raise NonFiniteError(
+            f"The environment returned a non-finite {what} at step {t + 1}. The run "
+            "stopped before storing it; fix the environment (or wrap it to sanitise "
+            "its outputs). The last good checkpoint remains."
+        )
     reset_obs = np.asarray(_env_call(s.env, "reset")[0], np.float32) if term or trunc else None
     return next_obs, reward, term, trunc, reset_obs
 
@@ -376,6 +409,7 @@ def _store_transition(s: _Seat, action, transition: tuple, t: int) -> None:
 # Signals
 # --------------------------------------------------------------------------------------------
 
+
 class StopSignals:
     """SIGINT and SIGTERM while a run trains: recorded, not raised, so that the trainer stops at its next
     step boundary (or abandons an evaluation) after a checkpoint. Installed in the main thread only (Python
@@ -394,7 +428,7 @@ class StopSignals:
     def requested(self) -> bool:
         return self.signum is not None
 
-    def __enter__(self) -> "StopSignals":
+    def __enter__(self) -> StopSignals:
         if _main_thread():
             self._old = {s: signal.signal(s, self._on_signal) for s in self.SIGNALS}
         return self
@@ -409,8 +443,17 @@ class StopSignals:
 # The trainer
 # --------------------------------------------------------------------------------------------
 
-def train(cfg: Config, run_dir: Path | None = None, *, overwrite: bool = False, seeds=None, progress: bool = True,
-          quiet: bool = False, sync_timing: bool = False) -> dict:
+
+def train(
+    cfg: Config,
+    run_dir: Path | None = None,
+    *,
+    overwrite: bool = False,
+    seeds=None,
+    progress: bool = True,
+    quiet: bool = False,
+    sync_timing: bool = False,
+) -> dict:
     """Train a new run, or with ``seeds`` several seeds at once. Returns a summary dict.
 
     With ``seeds`` every seed gets its own environments, replay and host RNG and its own ordinary run
@@ -423,8 +466,14 @@ def train(cfg: Config, run_dir: Path | None = None, *, overwrite: bool = False, 
     return _run(cfgs, dirs, parent, False, overwrite, progress, quiet, sync_timing)
 
 
-def resume(run_dir: Path, overrides: dict | None = None, *, progress: bool = True, quiet: bool = False,
-           sync_timing: bool = False) -> dict:
+def resume(
+    run_dir: Path,
+    overrides: dict | None = None,
+    *,
+    progress: bool = True,
+    quiet: bool = False,
+    sync_timing: bool = False,
+) -> dict:
     """Continue the run in ``run_dir`` (one run, or every seed of a ``--seeds`` directory) from its newest
     valid checkpoint, with the options in ``overrides`` (only ``config.RESUME_SAFE`` ones may change).
     Returns the summary :func:`train` returns."""
@@ -432,8 +481,7 @@ def resume(run_dir: Path, overrides: dict | None = None, *, progress: bool = Tru
     return _run(cfgs, dirs, parent, True, False, progress, quiet, sync_timing)
 
 
-def _run(cfgs, dirs, parent, resuming: bool, overwrite: bool, progress: bool, quiet: bool,
-         sync_timing: bool) -> dict:
+def _run(cfgs, dirs, parent, resuming: bool, overwrite: bool, progress: bool, quiet: bool, sync_timing: bool) -> dict:
     locks: list = []
     trainer = None
     try:
@@ -455,15 +503,25 @@ class Trainer:
     environments and loggers.
     """
 
-    def __init__(self, cfgs: list[Config], dirs: list[Path], parent: Path | None, resuming: bool,
-                 overwrite: bool, locks: list, quiet: bool):
+    def __init__(
+        self,
+        cfgs: list[Config],
+        dirs: list[Path],
+        parent: Path | None,
+        resuming: bool,
+        overwrite: bool,
+        locks: list,
+        quiet: bool,
+    ):
         for c in cfgs:
             validate(c)
         if cfgs[0].wandb:  # the W&B client must be installed before anything is written
             _tracking().require_wandb()
         if len({dataclasses.replace(c, seed=0) for c in cfgs}) > 1:
-            raise RunDirError(f"The seed directories under {parent} have different configurations (resumed or "
-                              f"edited apart); resume them one by one with `maxentdp train --resume {parent}/seed<k>`.")
+            raise RunDirError(
+                f"The seed directories under {parent} have different configurations (resumed or "
+                f"edited apart); resume them one by one with `maxentdp train --resume {parent}/seed<k>`."
+            )
         self.parent, self.dirs, self.resuming, self.quiet = parent, dirs, resuming, quiet
         self.seats: list[_Seat] = []
         self.bar = None
@@ -486,9 +544,12 @@ class Trainer:
             nbytes = predicted_nbytes(cfg.buffer_size, obs_dim, act_dim)
             who = f"seed {cfg.seed}" if S == 1 else f"seeds {','.join(str(s.cfg.seed) for s in seats)}"
             prec = "" if cfg.matmul_precision == "float32" else f" | {cfg.matmul_precision} products"
-            print(f"maxentdp {__version__} | {cfg.env} | preset {cfg.preset} | {who} | {cfg.steps} steps | "
-                  f"replay {cfg.buffer_size} transitions = {S * nbytes / 2**20:.1f} MiB | device "
-                  f"{jax.devices()[0].platform}{prec} | run dir {self.shown_dir}", file=sys.stderr)
+            print(
+                f"maxentdp {__version__} | {cfg.env} | preset {cfg.preset} | {who} | {cfg.steps} steps | "
+                f"replay {cfg.buffer_size} transitions = {S * nbytes / 2**20:.1f} MiB | device "
+                f"{jax.devices()[0].platform}{prec} | run dir {self.shown_dir}",
+                file=sys.stderr,
+            )
 
         self.learner = Learner(cfg, obs_dim, act_dim, alpha_ref=reference_temperature(cfg))
         states = [self.learner.init(jax.random.PRNGKey(s.cfg.seed)) for s in seats]
@@ -496,14 +557,17 @@ class Trainer:
             states = [_resume_seat(s, st, quiet) for s, st in zip(seats, states)]
             if len({s.h.t for s in seats}) > 1:
                 reached = ", ".join(f"seed {s.cfg.seed}: {s.h.t}" for s in seats)
-                raise RunDirError(f"The seeds under {parent} stopped at different steps ({reached}), e.g. after a "
-                                  "damaged checkpoint fell back to an older one. Resume them one by one with "
-                                  f"`maxentdp train --resume {parent}/seed<k>`.")
+                raise RunDirError(
+                    f"The seeds under {parent} stopped at different steps ({reached}), e.g. after a "
+                    "damaged checkpoint fell back to an older one. Resume them one by one with "
+                    f"`maxentdp train --resume {parent}/seed<k>`."
+                )
         self.state = _stack(states)
-        self._update, self._act = ((self.learner.update, self.learner.act) if S == 1 else
-                                   (self.learner.update_many, self.learner.act_many))
+        self._update, self._act = (
+            (self.learner.update, self.learner.act) if S == 1 else (self.learner.update_many, self.learner.act_many)
+        )
         self.saved_t = seats[0].resume_step  # the step of the checkpoint on disk (a stop right after it adds none)
-        self.last_m = None                    # the last update's metrics (on the device until logged)
+        self.last_m = None  # the last update's metrics (on the device until logged)
         self.signals = StopSignals()
         self._open_outputs()
 
@@ -523,8 +587,10 @@ class Trainer:
         seats, parent = self.seats, self.parent
         if parent is not None:
             parent.mkdir(parents=True, exist_ok=True)
-            rundir.write_atomic(parent / SEED_GROUP_MARKER, json.dumps({"seeds": [s.cfg.seed for s in seats],
-                                                                        "env": self.cfg.env}, indent=1))
+            rundir.write_atomic(
+                parent / SEED_GROUP_MARKER,
+                json.dumps({"seeds": [s.cfg.seed for s in seats], "env": self.cfg.env}, indent=1),
+            )
         columns = metric_columns(self.learner)
         for s in seats:
             s.obs = np.asarray(s.obs, np.float32)
@@ -532,19 +598,30 @@ class Trainer:
             # Written only now, once a resumed checkpoint has loaded. "config" keeps the defaults that depend
             # on other fields unresolved (buffer_size follows --steps when a run is extended); "resolved" is
             # what this run uses.
-            info = {"config": s.given.to_dict(), "resolved": s.cfg.to_dict(), "package_version": __version__,
-                    **git_commit(), "obs_dim": self.obs_dim, "act_dim": self.act_dim,
-                    "jax_version": jax.__version__}
+            info = {
+                "config": s.given.to_dict(),
+                "resolved": s.cfg.to_dict(),
+                "package_version": __version__,
+                **git_commit(),
+                "obs_dim": self.obs_dim,
+                "act_dim": self.act_dim,
+                "jax_version": jax.__version__,
+            }
             rundir.write_atomic(s.run_dir / RUN_MARKER, json.dumps(info, indent=1))
             if s.resume_step is not None and not (s.run_dir / rundir.METRICS_FILE).exists():
-                warnings.warn(f"{s.run_dir / rundir.METRICS_FILE} is missing (deleted or moved); a new one starts "
-                              f"at step {s.resume_step}, without the rows of the steps before.")
+                warnings.warn(
+                    f"{s.run_dir / rundir.METRICS_FILE} is missing (deleted or moved); a new one starts "
+                    f"at step {s.resume_step}, without the rows of the steps before."
+                )
             s.logger = MetricsLogger(s.run_dir, columns, s.resume_step)
             if s.cfg.wandb:
                 s.logger.mirror = _tracking().WandbRun(
-                    s.cfg, s.run_dir, self.resuming,
+                    s.cfg,
+                    s.run_dir,
+                    self.resuming,
                     group=s.cfg.wandb_group or (parent.name if parent is not None else None),
-                    info={k: info[k] for k in ("package_version", "git_commit", "obs_dim", "act_dim")})
+                    info={k: info[k] for k in ("package_version", "git_commit", "obs_dim", "act_dim")},
+                )
 
     def seat_state(self, i: int) -> AgentState:
         """Seed ``i``'s learner state (the states of several seeds are stacked on a leading axis)."""
@@ -560,13 +637,24 @@ class Trainer:
         with self.signals:
             if progress:
                 from tqdm import tqdm
-                self.bar = tqdm(total=cfg.steps, initial=self.t, unit="step", dynamic_ncols=True, mininterval=1.0,
-                                desc=cfg.env if self.S == 1 else f"{cfg.env} x{self.S} seeds", file=sys.stderr)
+
+                self.bar = tqdm(
+                    total=cfg.steps,
+                    initial=self.t,
+                    unit="step",
+                    dynamic_ncols=True,
+                    mininterval=1.0,
+                    desc=cfg.env if self.S == 1 else f"{cfg.env} x{self.S} seeds",
+                    file=sys.stderr,
+                )
             self.t_start = time.perf_counter()
             self.wall0 = [float(s.h.wall_s) for s in seats]
             try:
-                if (seats[0].h.eval_pending == self.t and cfg.eval_episodes > 0
-                        and not _has_eval_row(seats[0].run_dir, self.t)):
+                if (
+                    seats[0].h.eval_pending == self.t
+                    and cfg.eval_episodes > 0
+                    and not _has_eval_row(seats[0].run_dir, self.t)
+                ):
                     self.evaluate(self.t)  # the evaluation a signal abandoned, where the uninterrupted run has it
                 for s in seats:
                     s.h.eval_pending = None
@@ -644,8 +732,11 @@ class Trainer:
         m = jax.device_get(self.last_m) if self.last_m is not None else None
         for i, s in enumerate(self.seats):
             h = s.h
-            row = {"train/episode_return": h.last_ep_return, "train/episode_length": h.last_ep_length,
-                   "train/episodes": h.episodes}
+            row = {
+                "train/episode_return": h.last_ep_return,
+                "train/episode_length": h.last_ep_length,
+                "train/episodes": h.episodes,
+            }
             if m is not None:
                 row.update({k: (v if self.S == 1 else v[i]) for k, v in m.items() if k != "ok"})
             if self.cfg.ucb_coef > 0 and h.ucb_n:
@@ -667,8 +758,18 @@ class Trainer:
             rec = _video().Recorder([0], f"step {t}  ") if _video_due(cfg, t) else None
             recs.append(rec)
             try:
-                results.append(evaluate(self.learner, self.seat_state(i), s.eval_env, cfg.eval_episodes, s.cfg.seed,
-                                        t, on_frame=rec, should_stop=lambda: self.signals.requested))
+                results.append(
+                    evaluate(
+                        self.learner,
+                        self.seat_state(i),
+                        s.eval_env,
+                        cfg.eval_episodes,
+                        s.cfg.seed,
+                        t,
+                        on_frame=rec,
+                        should_stop=lambda: self.signals.requested,
+                    )
+                )
             except _EnvRaised as e:
                 for s_ in seats:
                     s_.h.eval_pending = t
@@ -692,14 +793,21 @@ class Trainer:
         for i, s in enumerate(self.seats):
             st = self.seat_state(i)
             if not bool(self.learner.all_finite(st)):
-                raise NonFiniteError(f"Refusing to write a non-finite checkpoint at step {s.h.t} of "
-                                     f"{s.run_dir} ({_nonfinite_report({}, st)}); the last good checkpoint "
-                                     "remains.")
+                raise NonFiniteError(
+                    f"Refusing to write a non-finite checkpoint at step {s.h.t} of "
+                    f"{s.run_dir} ({_nonfinite_report({}, st)}); the last good checkpoint "
+                    "remains."
+                )
             env_meta, env_arrays = envs.get_state(s.env) if with_env else ({}, {})
             arrays = {**s.replay.state_arrays(), **env_arrays, "obs": s.obs}
-            ckpt.save(s.run_dir / rundir.CHECKPOINTS_DIR, s.h.t, st, arrays,
-                      {"host": s.h.to_meta(), "rng": s.rng.bit_generator.state, "env": env_meta,
-                       "config": s.cfg.to_dict()}, self.cfg.keep_checkpoints)
+            ckpt.save(
+                s.run_dir / rundir.CHECKPOINTS_DIR,
+                s.h.t,
+                st,
+                arrays,
+                {"host": s.h.to_meta(), "rng": s.rng.bit_generator.state, "env": env_meta, "config": s.cfg.to_dict()},
+                self.cfg.keep_checkpoints,
+            )
         self.saved_t = self.t
 
     def stop(self, abandoned_eval: int | None = None) -> None:
@@ -732,19 +840,31 @@ class Trainer:
         seats, h0 = self.seats, self.seats[0].h
         wall = t_end - self.t_start
         learn_wall = t_end - self.t_learn0 if self.t_learn0 is not None else 0.0
-        summary = {"run_dir": str(self.shown_dir), "steps": h0.t, "last_eval_return": h0.last_eval,
-                   "episodes": h0.episodes, "wall_s": wall, "compiles": self.learner.trace_count,
-                   # steady state after warm-up: from the end of the first (compiling) update on
-                   "first_update_s": self.first_update_s, "learning_wall_s": learn_wall,
-                   "learning_steps": h0.t - self.t_learn_steps0,
-                   "update_share": self.t_update / learn_wall if learn_wall > 0 else float("nan")}
+        summary = {
+            "run_dir": str(self.shown_dir),
+            "steps": h0.t,
+            "last_eval_return": h0.last_eval,
+            "episodes": h0.episodes,
+            "wall_s": wall,
+            "compiles": self.learner.trace_count,
+            # steady state after warm-up: from the end of the first (compiling) update on
+            "first_update_s": self.first_update_s,
+            "learning_wall_s": learn_wall,
+            "learning_steps": h0.t - self.t_learn_steps0,
+            "update_share": self.t_update / learn_wall if learn_wall > 0 else float("nan"),
+        }
         if self.S > 1:
-            summary.update(seeds=[s.cfg.seed for s in seats], run_dirs=[str(s.run_dir) for s in seats],
-                           last_eval_returns=[s.h.last_eval for s in seats])
+            summary.update(
+                seeds=[s.cfg.seed for s in seats],
+                run_dirs=[str(s.run_dir) for s in seats],
+                last_eval_returns=[s.h.last_eval for s in seats],
+            )
         if not self.quiet:
             evals = "/".join(f"{s.h.last_eval:.1f}" for s in seats)
-            print(f"done: {h0.t} steps, last evaluation return {evals}, {wall:.0f} s, run dir {summary['run_dir']}",
-                  file=sys.stderr)
+            print(
+                f"done: {h0.t} steps, last evaluation return {evals}, {wall:.0f} s, run dir {summary['run_dir']}",
+                file=sys.stderr,
+            )
         return summary
 
     # --- helpers ----------------------------------------------------------------------------------
@@ -764,10 +884,12 @@ class Trainer:
         i = bad[0]
         mi = m if self.S == 1 else {k: v[i] for k, v in m.items()}
         who = "" if self.S == 1 else f" of seed {self.seats[i].cfg.seed}"
-        raise NonFiniteError(f"A non-finite value appeared in {where}{who}: "
-                             f"{_nonfinite_report(mi, self.seat_state(i))}. The run stopped; no non-finite "
-                             "checkpoint was written and the last good one remains. Lower the learning rates or "
-                             "check the environment's rewards.")
+        raise NonFiniteError(
+            f"A non-finite value appeared in {where}{who}: "
+            f"{_nonfinite_report(mi, self.seat_state(i))}. The run stopped; no non-finite "
+            "checkpoint was written and the last good one remains. Lower the learning rates or "
+            "check the environment's rewards."
+        )
 
     def _env_failed(self, e: _EnvRaised, s: _Seat, t: int, during: str, with_env: bool):
         """Checkpoint the last good state, then stop with the environment's own exit status."""
@@ -777,10 +899,12 @@ class Trainer:
         except (NonFiniteError, CheckpointError) as ce:
             kept = f"no checkpoint could be written ({ce}); the last good one on disk remains"
         who = "" if self.S == 1 else f" (seed {s.cfg.seed})"
-        raise EnvFailure(f"The environment {self.cfg.env}{who} raised {type(e.error).__name__} in {e.call}() "
-                         f"{during} {t + 1}: {e.error}. The run stopped and {kept}. Fix the environment "
-                         f"(`maxentdp check-env {self.cfg.env}` tests it), then continue with `maxentdp train "
-                         f"--resume {self.shown_dir}`.") from None
+        raise EnvFailure(
+            f"The environment {self.cfg.env}{who} raised {type(e.error).__name__} in {e.call}() "
+            f"{during} {t + 1}: {e.error}. The run stopped and {kept}. Fix the environment "
+            f"(`maxentdp check-env {self.cfg.env}` tests it), then continue with `maxentdp train "
+            f"--resume {self.shown_dir}`."
+        ) from None
 
 
 def append_wall(run_dir: Path, step: int, wall_s: float) -> None:
@@ -794,11 +918,13 @@ def append_wall(run_dir: Path, step: int, wall_s: float) -> None:
 
 def _video():
     from . import video
+
     return video
 
 
 def _tracking():
     from . import tracking
+
     return tracking
 
 
@@ -817,11 +943,13 @@ def _has_eval_row(run_dir: Path, step: int) -> bool:
 
 def _main_thread() -> bool:
     import threading
+
     return threading.current_thread() is threading.main_thread()
 
 
-def evaluate_run(run_dir: Path, episodes: int | None = None, candidates: int | None = None,
-                 video: Path | None = None) -> dict:
+def evaluate_run(
+    run_dir: Path, episodes: int | None = None, candidates: int | None = None, video: Path | None = None
+) -> dict:
     """Evaluate the newest valid checkpoint of a run with the paper's protocol; ``video``: also render the
     episodes to this MP4 file (the returns are the same)."""
     cfg = read_run_config(run_dir)
@@ -838,29 +966,45 @@ def evaluate_run(run_dir: Path, episodes: int | None = None, candidates: int | N
     root = Path(run_dir) / rundir.CHECKPOINTS_DIR
     if not ckpt.list_checkpoints(root):
         env.close()
-        raise CheckpointError(f"{run_dir} has no checkpoint yet: the run stopped (or is still running) before its "
-                              f"first save, which comes after --checkpoint-every={cfg.checkpoint_every} steps. "
-                              "Evaluate it once it has written one.")
+        raise CheckpointError(
+            f"{run_dir} has no checkpoint yet: the run stopped (or is still running) before its "
+            f"first save, which comes after --checkpoint-every={cfg.checkpoint_every} steps. "
+            "Evaluate it once it has written one."
+        )
     meta, state, _ = ckpt.load_latest(root, target, with_host=False)
     theirs, ours = meta.get("config") or {}, cfg.to_dict()
-    foreign = [f"{k}: {ours[k]!r} in config.json, {theirs[k]!r} in the checkpoint"
-               for k in ["seed", *structural_fields()] if k in theirs and theirs[k] != ours[k]]
+    foreign = [
+        f"{k}: {ours[k]!r} in config.json, {theirs[k]!r} in the checkpoint"
+        for k in ["seed", *structural_fields()]
+        if k in theirs and theirs[k] != ours[k]
+    ]
     if foreign:
-        warnings.warn(f"The checkpoint of step {meta['step']} in {root} was not written by the run that config.json "
-                      f"describes ({'; '.join(foreign)}); another run wrote into this directory. The evaluation "
-                      "below is of that checkpoint.", stacklevel=2)
+        warnings.warn(
+            f"The checkpoint of step {meta['step']} in {root} was not written by the run that config.json "
+            f"describes ({'; '.join(foreign)}); another run wrote into this directory. The evaluation "
+            "below is of that checkpoint.",
+            stacklevel=2,
+        )
     n = cfg.eval_episodes if episodes is None else episodes
     rec = None if video is None else _video().Recorder(None, f"step {meta['step']}  ", total=n)
     try:
         mean, std, length = evaluate(agent, state, env, n, cfg.seed, meta["step"], on_frame=rec)
     except _EnvRaised as e:
-        raise EnvFailure(f"The environment {cfg.env} raised {type(e.error).__name__} in {e.call}() during the "
-                         f"evaluation: {e.error}. Fix the environment (`maxentdp check-env {cfg.env}` tests "
-                         "it).") from None
+        raise EnvFailure(
+            f"The environment {cfg.env} raised {type(e.error).__name__} in {e.call}() during the "
+            f"evaluation: {e.error}. Fix the environment (`maxentdp check-env {cfg.env}` tests "
+            "it)."
+        ) from None
     finally:
         env.close()
-    out = {"run_dir": str(run_dir), "step": meta["step"], "episodes": n, "return_mean": mean, "return_std": std,
-           "length_mean": length}
+    out = {
+        "run_dir": str(run_dir),
+        "step": meta["step"],
+        "episodes": n,
+        "return_mean": mean,
+        "return_std": std,
+        "length_mean": length,
+    }
     if rec is not None:
         out["video"] = str(rec.write(video))
     return out

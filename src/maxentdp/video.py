@@ -58,7 +58,7 @@ def select_gl() -> str:
     tried = {}
     if given and given not in ("egl", "osmesa", "glfw"):
         tried[given] = "not a back end MuJoCo's Gymnasium renderer knows (egl, osmesa or glfw)"
-    for b in ([given] if given else list(BACKENDS)):
+    for b in [given] if given else list(BACKENDS):
         if b in tried:
             continue
         why = _probe(b)
@@ -72,7 +72,8 @@ def select_gl() -> str:
         "one: EGL, which uses the GPU driver's or Mesa's libEGL (Debian/Ubuntu: `apt-get install libegl1`), or "
         "OSMesa, software rendering without a GPU (`apt-get install libosmesa6`); then rerun, choosing it with "
         "MUJOCO_GL=egl or MUJOCO_GL=osmesa if you like (unset, maxentdp tries EGL, then OSMesa). Nothing was "
-        "written.")
+        "written."
+    )
 
 
 def check_output(path) -> Path:
@@ -90,6 +91,7 @@ def make_render_env(env_id: str, width: int = WIDTH, height: int = HEIGHT):
     evaluation resets with its own seeds before every episode, so the check leaves no trace in it)."""
     from . import envs
     from .errors import EnvError
+
     try:  # before MuJoCo is first imported, which reads MUJOCO_GL
         select_gl()
         no_gl = None
@@ -112,19 +114,24 @@ def make_render_env(env_id: str, width: int = WIDTH, height: int = HEIGHT):
         frame = env.render()
     except Exception as e:
         env.close()
-        raise RenderError(f"Environment {env_id!r} could not render a frame off-screen ({type(e).__name__}: "
-                          f"{e}). MuJoCo tasks render through EGL or OSMesa (set MUJOCO_GL=egl or osmesa); other "
-                          "environments need their own renderer (Gymnasium's classic-control tasks: `pip install "
-                          "'gymnasium[classic-control]'`). Nothing was written.") from None
+        raise RenderError(
+            f"Environment {env_id!r} could not render a frame off-screen ({type(e).__name__}: "
+            f"{e}). MuJoCo tasks render through EGL or OSMesa (set MUJOCO_GL=egl or osmesa); other "
+            "environments need their own renderer (Gymnasium's classic-control tasks: `pip install "
+            "'gymnasium[classic-control]'`). Nothing was written."
+        ) from None
     if not (isinstance(frame, np.ndarray) and frame.ndim == 3 and frame.shape[-1] == 3):
         env.close()
-        raise RenderError(f"Environment {env_id!r} renders {type(frame).__name__} "
-                          f"{getattr(frame, 'shape', '')}, not an RGB array (H, W, 3); it cannot be recorded.")
+        raise RenderError(
+            f"Environment {env_id!r} renders {type(frame).__name__} "
+            f"{getattr(frame, 'shape', '')}, not an RGB array (H, W, 3); it cannot be recorded."
+        )
     return env
 
 
 def _font(height: int):
     from PIL import ImageFont
+
     try:
         return ImageFont.load_default(size=max(10, height // 18))
     except TypeError:  # Pillow < 10.1: one bitmap size
@@ -134,6 +141,7 @@ def _font(height: int):
 def stamp(frame: np.ndarray, text: str, font=None) -> np.ndarray:
     """``frame`` with ``text`` in white on a dark box in its top-left corner."""
     from PIL import Image, ImageDraw
+
     img = Image.fromarray(np.ascontiguousarray(frame, dtype=np.uint8))
     draw = ImageDraw.Draw(img)
     font = font or _font(img.height)
@@ -170,12 +178,21 @@ class Recorder:
         """Write the frames as an H.264 MP4 at the environment's frame rate (atomically: a temporary file
         renamed into place). Returns the path."""
         import imageio.v2 as imageio
+
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.stem}.part{os.getpid()}.mp4")
         try:
-            with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=self.fps, codec="libx264", quality=7,
-                                    macro_block_size=16, ffmpeg_log_level="error") as w:
+            with imageio.get_writer(
+                tmp,
+                format="FFMPEG",
+                mode="I",
+                fps=self.fps,
+                codec="libx264",
+                quality=7,
+                macro_block_size=16,
+                ffmpeg_log_level="error",
+            ) as w:
                 for f in self.frames:
                     w.append_data(f)
             os.replace(tmp, path)

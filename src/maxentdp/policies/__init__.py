@@ -31,12 +31,13 @@ batch of B states of size S and actions of size d in [-1, 1]:
 
 from __future__ import annotations
 
-from typing import Any, Callable, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 #: ``--algo`` value -> ``"module:Class"`` of its policy in this package.
 POLICIES = {
-    "maxentdp": "diffusion_policy:DiffusionPolicy",   # Dong et al. 2025: diffusion policy, QNE, Eq. 7 log pi
-    "sac": "gaussian:GaussianPolicy",                 # Haarnoja et al. 2018: tanh-Gaussian policy
+    "maxentdp": "diffusion_policy:DiffusionPolicy",  # Dong et al. 2025: diffusion policy, QNE, Eq. 7 log pi
+    "sac": "gaussian:GaussianPolicy",  # Haarnoja et al. 2018: tanh-Gaussian policy
 }
 
 
@@ -54,4 +55,3 @@ class Policy(Protocol):
     def actor_loss(self, critic, critic_target, obs, act, alpha, keys) -> tuple[Callable, dict]: ...
 
     def eval_action(self, params, critic_target, obs, key): ...
-

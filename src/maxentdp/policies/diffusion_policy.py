@@ -32,10 +32,9 @@ class DiffusionPolicy:
     def sample(self, params, obs, key):
         """a ~ pi(.|s) by DDPM with x0 clipping. obs (B, S) -> (B, d)."""
         T, d = self.cfg.diffusion_steps, self.act_dim
-        h_obs = nets.noise_obs_features(params, obs, d)                         # (B, H)
-        h_t = nets.noise_time_features(params, dfn.sampler_logsnr(T), d)        # (T, H)
-        return dfn.ddpm_sample(lambda x, i: nets.noise_head(params, h_obs + h_t[i], x),
-                               key, (*obs.shape[:-1], d), T)
+        h_obs = nets.noise_obs_features(params, obs, d)  # (B, H)
+        h_t = nets.noise_time_features(params, dfn.sampler_logsnr(T), d)  # (T, H)
+        return dfn.ddpm_sample(lambda x, i: nets.noise_head(params, h_obs + h_t[i], x), key, (*obs.shape[:-1], d), T)
 
     def log_prob(self, params, obs, a, key):
         """log pi(a|s) by the paper's Eq. 7. obs (B, S), a (B, d) -> (B,).
@@ -44,13 +43,14 @@ class DiffusionPolicy:
         the blocked layout runs the grid steps one at a time (the (B*N, H) activations stay in cache).
         """
         c, d = self.cfg, self.act_dim
-        h_obs = nets.noise_obs_features(params, obs, d)[..., None, :]          # (B, 1, H)
+        h_obs = nets.noise_obs_features(params, obs, d)[..., None, :]  # (B, 1, H)
 
-        def eps_fn(a_t, logsnr):                                                # (B, N, d), ()
+        def eps_fn(a_t, logsnr):  # (B, N, d), ()
             return nets.noise_head(params, h_obs + nets.noise_time_features(params, logsnr, d), a_t)
 
-        return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule,
-                            map_steps=self.chunk_logprob)
+        return dfn.log_prob(
+            eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule, map_steps=self.chunk_logprob
+        )
 
     def sample_logp(self, params, obs, key, logp_key):
         """a ~ pi(.|s) by the sampler and log pi(a|s) by Eq. 7 with ``logp_key``."""
@@ -86,12 +86,14 @@ class DiffusionPolicy:
         """eps* of the actor loss: QNE (default), QSM or iDEM (docs/algorithm.md)."""
         c = self.cfg
         if c.actor_target == "qsm":
+
             def q_at(a):
                 return self.q_reduce(nets.critic_apply(target_params, obs, a), k_sub).sum()
+
             g = jax.grad(q_at)(a_t)
             return jax.lax.stop_gradient(dfn.qsm_target(g, ab, alpha)), {"w_max": jnp.asarray(0.0)}
-        eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, c.qne_candidates)                 # (B, K, d)
-        h = nets.critic_obs_features(target_params, obs)[:, :, None, :]                  # (E, B, 1, H)
+        eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, c.qne_candidates)  # (B, K, d)
+        h = nets.critic_obs_features(target_params, obs)[:, :, None, :]  # (E, B, 1, H)
 
         def q_cand(h, a):
             return self.q_reduce(nets.critic_head(target_params, h, a, self.loop_critics), k_sub)  # (b, K)
@@ -100,7 +102,7 @@ class DiffusionPolicy:
         bc = self.qne_chunk(B, K)
         if bc < B:
             # Blocks of bc states (about 8k candidate rows) at a time: activations stay in cache.
-            hs = jnp.moveaxis(h.reshape(h.shape[0], B // bc, bc, 1, h.shape[-1]), 1, 0)   # (n, E, bc, 1, H)
+            hs = jnp.moveaxis(h.reshape(h.shape[0], B // bc, bc, 1, h.shape[-1]), 1, 0)  # (n, E, bc, 1, H)
             qk = jax.lax.map(lambda x: q_cand(*x), (hs, a0.reshape(B // bc, bc, K, -1))).reshape(B, K)
         else:
             qk = q_cand(h, a0)

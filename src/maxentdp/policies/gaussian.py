@@ -41,7 +41,7 @@ class GaussianPolicy:
         z = jax.random.normal(key, mu.shape)
         u = mu + jnp.exp(log_std) * z
         a = jnp.tanh(u)
-        logp = jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+        logp = jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
         logp = logp - jnp.sum(2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
         return a, logp
 
@@ -58,8 +58,8 @@ class GaussianPolicy:
         a = jnp.clip(a, -1 + 1e-6, 1 - 1e-6)
         u = jnp.arctanh(a)
         z = (u - mu) / jnp.exp(log_std)
-        logp = jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
-        return logp - jnp.sum(jnp.log(1 - a ** 2 + 1e-6), axis=-1)
+        logp = jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+        return logp - jnp.sum(jnp.log(1 - a**2 + 1e-6), axis=-1)
 
     def actor_loss(self, critic, critic_target, obs, act, alpha, keys):
         """SAC's policy loss E[alpha log pi(a|s) - Q(s, a)], a reparameterised from the state, Q the

@@ -29,22 +29,47 @@ from .tables import (
     write_table_csv,
 )
 
-__all__ = ["REPORT_MARKER", "Run", "SEED_RESULTS", "SEED_STEPS", "build_report", "cli_report", "collect_runs",
-           "group_runs", "iqm_ci", "load_run", "mean_curve", "parse_thresholds", "table_markdown", "table_rows",
-           "threshold_markdown", "threshold_rows", "variant_label", "variant_name"]
+__all__ = [
+    "REPORT_MARKER",
+    "Run",
+    "SEED_RESULTS",
+    "SEED_STEPS",
+    "build_report",
+    "cli_report",
+    "collect_runs",
+    "group_runs",
+    "iqm_ci",
+    "load_run",
+    "mean_curve",
+    "parse_thresholds",
+    "table_markdown",
+    "table_rows",
+    "threshold_markdown",
+    "threshold_rows",
+    "variant_label",
+    "variant_name",
+]
 
 #: First line of every report.md we write; an --out directory holding it may be overwritten.
 REPORT_MARKER = "<!-- maxentdp report -->"
 TABLE_MD, TABLE_CSV, REPORT_MD = "table1.md", "table1.csv", "report.md"
 EVALS_CSV, THRESHOLD_MD = "evaluations.csv", "steps_to_return.md"
-OUR_FILES = (REPORT_MD, TABLE_MD, TABLE_CSV, EVALS_CSV, THRESHOLD_MD,
-             *(f"{f}.{e}" for f in FIGURES for e in ("png", "pdf")))
+OUR_FILES = (
+    REPORT_MD,
+    TABLE_MD,
+    TABLE_CSV,
+    EVALS_CSV,
+    THRESHOLD_MD,
+    *(f"{f}.{e}" for f in FIGURES for e in ("png", "pdf")),
+)
 
 
 def _check_out_dir(out_dir: Path) -> None:
     if out_dir.exists() and not out_dir.is_dir():
-        raise RunDirError(f"--out {out_dir} is a file, not a directory. Pass a new or empty directory (or one "
-                          "holding an earlier report) as --out.")
+        raise RunDirError(
+            f"--out {out_dir} is a file, not a directory. Pass a new or empty directory (or one "
+            "holding an earlier report) as --out."
+        )
     if out_dir.is_dir() and any(out_dir.iterdir()):
         md = out_dir / REPORT_MD
         first = ""
@@ -52,26 +77,35 @@ def _check_out_dir(out_dir: Path) -> None:
             with open(md, errors="replace") as f:
                 first = f.readline().strip()
         if first != REPORT_MARKER:
-            raise RunDirError(f"--out {out_dir} is a non-empty directory that does not hold an earlier maxentdp "
-                              "report (no report.md starting with the line "
-                              f"'{REPORT_MARKER}'), so nothing was written to protect its files. Pass a new or "
-                              "empty directory, or the directory of an earlier `maxentdp report`.")
+            raise RunDirError(
+                f"--out {out_dir} is a non-empty directory that does not hold an earlier maxentdp "
+                "report (no report.md starting with the line "
+                f"'{REPORT_MARKER}'), so nothing was written to protect its files. Pass a new or "
+                "empty directory, or the directory of an earlier `maxentdp report`."
+            )
 
 
 def _check_inputs(runs_dir: Path, final_evals: int, n_bootstrap: int) -> None:
     if int(final_evals) < 1:
-        raise ConfigError(f"Invalid --final-evals={final_evals}: the final return averages the last K "
-                          "evaluations of each run, so use K >= 1 (1 = the evaluation at the run's last step).")
+        raise ConfigError(
+            f"Invalid --final-evals={final_evals}: the final return averages the last K "
+            "evaluations of each run, so use K >= 1 (1 = the evaluation at the run's last step)."
+        )
     if int(n_bootstrap) < 100:
-        raise ConfigError(f"Invalid --bootstrap={n_bootstrap}: the IQM confidence interval needs at least 100 "
-                          "bootstrap resamples (default 2000).")
+        raise ConfigError(
+            f"Invalid --bootstrap={n_bootstrap}: the IQM confidence interval needs at least 100 "
+            "bootstrap resamples (default 2000)."
+        )
     if not runs_dir.exists():
-        raise RunDirError(f"RUNS_DIR {runs_dir} does not exist. Pass the directory that holds your run "
-                          "directories (e.g. the --runs-dir of a sweep or the parent of `maxentdp train` "
-                          "--run-dir outputs).")
+        raise RunDirError(
+            f"RUNS_DIR {runs_dir} does not exist. Pass the directory that holds your run "
+            "directories (e.g. the --runs-dir of a sweep or the parent of `maxentdp train` "
+            "--run-dir outputs)."
+        )
     if not runs_dir.is_dir():
-        raise RunDirError(f"RUNS_DIR {runs_dir} is a file, not a directory. Pass the directory that holds your "
-                          "run directories.")
+        raise RunDirError(
+            f"RUNS_DIR {runs_dir} is a file, not a directory. Pass the directory that holds your run directories."
+        )
 
 
 def _figure_text(written: dict[str, list[Path]], groups, drawn: bool = True) -> list[str]:
@@ -81,26 +115,38 @@ def _figure_text(written: dict[str, list[Path]], groups, drawn: bool = True) -> 
     if not drawn:
         return out + ["Figures were not requested (`build_report(..., figures=False)`).", ""]
     if written[FIGURES[0]]:
-        out += ["![Figure 1: learning curves](fig1_learning_curves.png)", "",
-                "**Figure 1.** Evaluation return (`eval/return_mean`) against environment steps, one panel per "
-                "task, one line per variant except the UCB variants: mean over seeds with a band of ± one "
-                "sample std. Seeds are interpolated linearly onto the union of their evaluation steps, within "
-                "the range all seeds of the line cover. PDF: `fig1_learning_curves.pdf`.", ""]
+        out += [
+            "![Figure 1: learning curves](fig1_learning_curves.png)",
+            "",
+            "**Figure 1.** Evaluation return (`eval/return_mean`) against environment steps, one panel per "
+            "task, one line per variant except the UCB variants: mean over seeds with a band of ± one "
+            "sample std. Seeds are interpolated linearly onto the union of their evaluation steps, within "
+            "the range all seeds of the line cover. PDF: `fig1_learning_curves.pdf`.",
+            "",
+        ]
     else:
         out += ["Figure 1 was not drawn: no task has a non-UCB variant.", ""]
     if written[FIGURES[1]]:
-        out += ["![Figure 2: UCB exploration](fig2_ucb.png)", "",
-                "**Figure 2.** Tasks with at least one UCB variant. Top: evaluation return of every variant of "
-                "the task; bottom: the UCB bonus λ·σ of the chosen exploration action (`explore/ucb_bonus`) "
-                "for the UCB variants. Mean ± sample std over seeds. PDF: `fig2_ucb.pdf`.", ""]
+        out += [
+            "![Figure 2: UCB exploration](fig2_ucb.png)",
+            "",
+            "**Figure 2.** Tasks with at least one UCB variant. Top: evaluation return of every variant of "
+            "the task; bottom: the UCB bonus λ·σ of the chosen exploration action (`explore/ucb_bonus`) "
+            "for the UCB variants. Mean ± sample std over seeds. PDF: `fig2_ucb.pdf`.",
+            "",
+        ]
     else:
         out += ["Figure 2 was not drawn: no task has a UCB variant (`--ucb-coef > 0`).", ""]
     if written[FIGURES[2]]:
-        out += ["![Figure 3: temperature and RND](fig3_alpha_rnd.png)", "",
-                "**Figure 3.** Left: the learned temperature divided by the authors' per-environment temperature "
-                "(`temperature/alpha_ratio`; dashed line at 1) for runs with `--auto-alpha`. Right: the RND "
-                "bonus added to the reward (`explore/rnd_bonus`) for runs with `--rnd`. One line per task and "
-                "variant, mean over seeds. PDF: `fig3_alpha_rnd.pdf`.", ""]
+        out += [
+            "![Figure 3: temperature and RND](fig3_alpha_rnd.png)",
+            "",
+            "**Figure 3.** Left: the learned temperature divided by the authors' per-environment temperature "
+            "(`temperature/alpha_ratio`; dashed line at 1) for runs with `--auto-alpha`. Right: the RND "
+            "bonus added to the reward (`explore/rnd_bonus`) for runs with `--rnd`. One line per task and "
+            "variant, mean over seeds. PDF: `fig3_alpha_rnd.pdf`.",
+            "",
+        ]
     return out
 
 
@@ -115,17 +161,29 @@ def _notes(runs: list[Run], groups) -> list[str]:
     for (task, variant), rs in groups.items():
         seeds = [r.seed for r in rs]
         for s in sorted({s for s in seeds if seeds.count(s) > 1}, key=str):
-            dups.append(f"- {task} / {variant_label(variant)} seed {s}: "
-                        + ", ".join(f"`{r.rel}`" for r in rs if r.seed == s))
+            dups.append(
+                f"- {task} / {variant_label(variant)} seed {s}: " + ", ".join(f"`{r.rel}`" for r in rs if r.seed == s)
+            )
     if dups:
-        out += ["", "## Repeated seeds", "",
-                "These runs share task, variant and seed; each is counted as a separate seed in the table.", ""]
+        out += [
+            "",
+            "## Repeated seeds",
+            "",
+            "These runs share task, variant and seed; each is counted as a separate seed in the table.",
+            "",
+        ]
         out += dups
     return out + [""]
 
 
-def build_report(runs_dir, out_dir, final_evals: int = 1, n_bootstrap: int = 2000, figures: bool = True,
-                 thresholds: Optional[dict] = None) -> dict:
+def build_report(
+    runs_dir,
+    out_dir,
+    final_evals: int = 1,
+    n_bootstrap: int = 2000,
+    figures: bool = True,
+    thresholds: Optional[dict] = None,
+) -> dict:
     """Write table1.md, table1.csv, evaluations.csv, the figures (PNG and PDF) and report.md to ``out_dir``;
     with ``thresholds`` ({env: return}) also steps_to_return.md.
 
@@ -137,10 +195,12 @@ def build_report(runs_dir, out_dir, final_evals: int = 1, n_bootstrap: int = 200
     _check_inputs(runs_dir, final_evals, n_bootstrap)
     runs = collect_runs(runs_dir)
     if not runs:
-        raise RunDirError(f"No run directories found under {runs_dir}: a run directory is one holding the "
-                          "config.json (and metrics.csv) written by `maxentdp train`. Point RUNS_DIR at a "
-                          "directory containing such run directories at any depth, e.g. the --runs-dir of a "
-                          "sweep (laid out as <experiment>/<EnvId>/<variant>/seed<k>/).")
+        raise RunDirError(
+            f"No run directories found under {runs_dir}: a run directory is one holding the "
+            "config.json (and metrics.csv) written by `maxentdp train`. Point RUNS_DIR at a "
+            "directory containing such run directories at any depth, e.g. the --runs-dir of a "
+            "sweep (laid out as <experiment>/<EnvId>/<variant>/seed<k>/)."
+        )
     _check_out_dir(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report_md = out_dir / REPORT_MD
@@ -176,37 +236,61 @@ def build_report(runs_dir, out_dir, final_evals: int = 1, n_bootstrap: int = 200
 
     used = [r for r in runs if r.skip is None]
     versions = sorted({str(r.package_version) for r in used if r.package_version})
-    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    last = ("the evaluation at the run's last step" if final_evals == 1
-            else f"the run's last {final_evals} evaluations (all of them if it has fewer)")
-    lines = [REPORT_MARKER, "# MaxEntDP report: Table 1 and Figures 1-3", "",
-             f"Generated {now} by maxentdp {__version__} (`maxentdp report`) from `{runs_dir.resolve()}`: "
-             f"{len(runs)} run directories found, {len(used)} used, {len(runs) - len(used)} skipped"
-             + (f"; the runs were written by maxentdp {', '.join(versions)}" if versions else "") + ".", "",
-             "## Definition of \"final\"", "",
-             f"A run's *final* return is the mean of `eval/return_mean` over {last} (`--final-evals "
-             f"{final_evals}`). A run whose last evaluation is before its configured `steps` is *incomplete*: it "
-             f"is still included, and its row is marked {INCOMPLETE_MARK}. Across seeds: mean and sample standard "
-             f"deviation (ddof = 1; – for a single seed), and the IQM (25%-trimmed mean, "
-             f"`scipy.stats.trim_mean(x, 0.25)`) with a 95% percentile-bootstrap CI over seeds ({n_bootstrap} "
-             "resamples, generator seeded with 0).", "",
-             "## Table 1", "", table_md, "Machine-readable: `table1.csv`; every evaluation of every run: "
-             "`evaluations.csv`.", "",
-             *(["## Steps to return", "", thr_md] if thresholds else []),
-             *_figure_text(written, groups, figures), *_notes(runs, groups)]
+    now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    last = (
+        "the evaluation at the run's last step"
+        if final_evals == 1
+        else f"the run's last {final_evals} evaluations (all of them if it has fewer)"
+    )
+    lines = [
+        REPORT_MARKER,
+        "# MaxEntDP report: Table 1 and Figures 1-3",
+        "",
+        f"Generated {now} by maxentdp {__version__} (`maxentdp report`) from `{runs_dir.resolve()}`: "
+        f"{len(runs)} run directories found, {len(used)} used, {len(runs) - len(used)} skipped"
+        + (f"; the runs were written by maxentdp {', '.join(versions)}" if versions else "")
+        + ".",
+        "",
+        '## Definition of "final"',
+        "",
+        f"A run's *final* return is the mean of `eval/return_mean` over {last} (`--final-evals "
+        f"{final_evals}`). A run whose last evaluation is before its configured `steps` is *incomplete*: it "
+        f"is still included, and its row is marked {INCOMPLETE_MARK}. Across seeds: mean and sample standard "
+        f"deviation (ddof = 1; – for a single seed), and the IQM (25%-trimmed mean, "
+        f"`scipy.stats.trim_mean(x, 0.25)`) with a 95% percentile-bootstrap CI over seeds ({n_bootstrap} "
+        "resamples, generator seeded with 0).",
+        "",
+        "## Table 1",
+        "",
+        table_md,
+        "Machine-readable: `table1.csv`; every evaluation of every run: `evaluations.csv`.",
+        "",
+        *(["## Steps to return", "", thr_md] if thresholds else []),
+        *_figure_text(written, groups, figures),
+        *_notes(runs, groups),
+    ]
     report_md.write_text("\n".join(lines))
     files.append(report_md)
-    return {"runs": len(used), "found": len(runs), "rows": rows, "files": [str(p) for p in files],
-            "skipped": [{"path": str(r.path), "reason": r.skip} for r in runs if r.skip is not None],
-            "incomplete": [str(r.path) for r in used if r.incomplete], "report": str(report_md),
-            "table_md": table_md, "threshold_rows": thr_rows, "threshold_md": thr_md}
+    return {
+        "runs": len(used),
+        "found": len(runs),
+        "rows": rows,
+        "files": [str(p) for p in files],
+        "skipped": [{"path": str(r.path), "reason": r.skip} for r in runs if r.skip is not None],
+        "incomplete": [str(r.path) for r in used if r.incomplete],
+        "report": str(report_md),
+        "table_md": table_md,
+        "threshold_rows": thr_rows,
+        "threshold_md": thr_md,
+    }
 
 
 def cli_report(args) -> int:
     """``maxentdp report RUNS_DIR --out DIR [--final-evals K] [--bootstrap N]``."""
     thresholds = parse_thresholds(getattr(args, "threshold", None))
-    res = build_report(args.runs_dir, args.out, final_evals=args.final_evals, n_bootstrap=args.bootstrap,
-                       thresholds=thresholds)
+    res = build_report(
+        args.runs_dir, args.out, final_evals=args.final_evals, n_bootstrap=args.bootstrap, thresholds=thresholds
+    )
     print(res["table_md"])
     if thresholds:
         print(res["threshold_md"])

@@ -15,8 +15,10 @@ FIGURES = ("fig1_learning_curves", "fig2_ucb", "fig3_alpha_rnd")
 
 def _pyplot():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -29,6 +31,7 @@ def _steps_formatter():
         if abs(x) >= 1e3:
             return f"{x / 1e3:g}k"
         return f"{x:g}"
+
     return FuncFormatter(f)
 
 
@@ -157,22 +160,35 @@ def figure_alpha_rnd(groups, out_dir: Path) -> list[Path]:
             if sel:
                 k = per_task.setdefault(t, 0)
                 per_task[t] += 1
-                drawn |= _plot_group(ax, sel, column, f"{t} — {variant_label(v)}", task_color[t],
-                                     band=False, ls=styles[k % len(styles)])
+                drawn |= _plot_group(
+                    ax, sel, column, f"{t} — {variant_label(v)}", task_color[t], band=False, ls=styles[k % len(styles)]
+                )
         if not drawn:
             _empty(ax, title, empty_text)
             return False
         _style(ax, title, ylabel)
         return True
 
-    if panel(left, lambda r: bool(r.resolved.get("auto_alpha")), ALPHA_COL, "Learned temperature",
-             "α / authors' α (temperature/alpha_ratio)", "no runs with --auto-alpha"):
+    if panel(
+        left,
+        lambda r: bool(r.resolved.get("auto_alpha")),
+        ALPHA_COL,
+        "Learned temperature",
+        "α / authors' α (temperature/alpha_ratio)",
+        "no runs with --auto-alpha",
+    ):
         left.axhline(1.0, color="0.3", lw=1, ls="--", label="authors' α")
         left.legend(fontsize=8, loc="best")
         ys = np.concatenate([ln.get_ydata() for ln in left.get_lines()])
         if np.all(ys > 0) and ys.max() / ys.min() > 20:
             left.set_yscale("log")
-    panel(right, lambda r: bool(r.resolved.get("rnd")), RND_COL, "RND intrinsic reward",
-          "RND bonus (explore/rnd_bonus)", "no runs with --rnd")
+    panel(
+        right,
+        lambda r: bool(r.resolved.get("rnd")),
+        RND_COL,
+        "RND intrinsic reward",
+        "RND bonus (explore/rnd_bonus)",
+        "no runs with --rnd",
+    )
     fig.suptitle("Figure 3. Temperature autotuning and RND bonus (mean over seeds)", fontsize=12)
     return _save(fig, out_dir, FIGURES[2])

@@ -15,20 +15,30 @@ from .. import rundir
 from ..config import env_base_name
 from ..logger import EVAL_COLUMNS
 
-EVAL_COL = EVAL_COLUMNS[0]            # "eval/return_mean"
+EVAL_COL = EVAL_COLUMNS[0]  # "eval/return_mean"
 ALPHA_COL = "temperature/alpha_ratio"
 RND_COL = "explore/rnd_bonus"
 UCB_COL = "explore/ucb_bonus"
 
 # The seed report's order of tasks and variants (table rows and figure legends).
 TASK_ORDER = ("HalfCheetah", "Swimmer", "Hopper", "Walker2d", "Ant", "Humanoid")
-VARIANT_ORDER = ("vanilla", "rnd", "auto-alpha", "auto-alpha+rnd", "ucb-0.01-n5", "ucb-0.1-n5", "ucb-0.2-n5",
-                 "ucb-0.4-n5", "ucb-0.1-n10")
+VARIANT_ORDER = (
+    "vanilla",
+    "rnd",
+    "auto-alpha",
+    "auto-alpha+rnd",
+    "ucb-0.01-n5",
+    "ucb-0.1-n5",
+    "ucb-0.2-n5",
+    "ucb-0.4-n5",
+    "ucb-0.1-n10",
+)
 
 
 # --------------------------------------------------------------------------------------------
 # Variants
 # --------------------------------------------------------------------------------------------
+
 
 def variant_name(resolved: dict) -> str:
     """Variant of a run from its resolved configuration, e.g. ``"auto-alpha+rnd"``, ``"ucb-0.1-n5"``.
@@ -90,22 +100,23 @@ def _task_key(task: str) -> tuple:
 # Reading run directories
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass
 class Run:
     """One run directory. ``skip`` is the reason it cannot be used (None when it can)."""
 
     path: Path
-    rel: str                                  # path relative to RUNS_DIR (for display)
+    rel: str  # path relative to RUNS_DIR (for display)
     skip: Optional[str] = None
     env: str = ""
     variant: str = ""
     seed: Optional[int] = None
-    steps: int = 0                            # configured (resolved) total steps
+    steps: int = 0  # configured (resolved) total steps
     experiment: Optional[str] = None
     resolved: dict = field(default_factory=dict)
     package_version: Optional[str] = None
     series: dict = field(default_factory=dict)  # column -> (steps array, values array), finite cells only
-    wall: dict = field(default_factory=dict)    # evaluation step -> training wall seconds so far (wall.csv)
+    wall: dict = field(default_factory=dict)  # evaluation step -> training wall seconds so far (wall.csv)
 
     @property
     def eval_steps(self) -> np.ndarray:
@@ -170,8 +181,9 @@ def load_run(run_dir: Path, runs_dir: Path) -> Run:
         return run
     run.wall = rundir.read_wall(run_dir)
     if EVAL_COL not in run.series or not len(run.series[EVAL_COL][0]):
-        run.skip = ("no evaluation rows in metrics.csv (eval_episodes is 0, or the run stopped before its "
-                    "first evaluation)")
+        run.skip = (
+            "no evaluation rows in metrics.csv (eval_episodes is 0, or the run stopped before its first evaluation)"
+        )
     return run
 
 

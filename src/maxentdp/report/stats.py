@@ -13,6 +13,7 @@ NAN = float("nan")
 def iqm(x, axis=-1):
     """Interquartile mean: the 25%-trimmed mean (``scipy.stats.trim_mean(x, 0.25)``)."""
     from scipy.stats import trim_mean
+
     return trim_mean(x, 0.25, axis=axis)
 
 
@@ -24,6 +25,7 @@ def iqm_ci(x, n_resamples: int = 2000) -> tuple[float, float]:
     if np.all(x == x[0]):
         return float(x[0]), float(x[0])
     from scipy.stats import bootstrap
+
     kw = dict(n_resamples=n_resamples, method="percentile", confidence_level=0.95, vectorized=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

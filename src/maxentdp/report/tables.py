@@ -25,8 +25,7 @@ DASH = "–"
 INCOMPLETE_MARK = "†"
 
 
-def table_rows(groups: dict[tuple[str, str], list[Run]], final_evals: int = 1,
-               n_bootstrap: int = 2000) -> list[dict]:
+def table_rows(groups: dict[tuple[str, str], list[Run]], final_evals: int = 1, n_bootstrap: int = 2000) -> list[dict]:
     """One dict per (task, variant); missing numbers are NaN."""
     rows = []
     for (task, variant), runs in groups.items():
@@ -38,15 +37,27 @@ def table_rows(groups: dict[tuple[str, str], list[Run]], final_evals: int = 1,
         mean = float(np.mean(x))
         lo, hi = iqm_ci(x, n_bootstrap)
         incomplete = [r for r in runs if r.incomplete]
-        rows.append({
-            "task": task, "variant": variant, "label": variant_label(variant), "n": len(runs),
-            "mean": mean, "std": float(np.std(x, ddof=1)) if len(x) >= 2 else NAN,
-            "iqm": float(iqm(x)), "iqm_lo": lo, "iqm_hi": hi,
-            "seed_mean": float(seed_mean), "seed_std": float(seed_std), "diff": mean - seed_mean,
-            "incomplete": len(incomplete),
-            "min_step": min(r.last_step for r in runs), "steps": max(r.steps for r in runs),
-            "finals": [float(v) for v in x], "seeds": [r.seed for r in runs],
-        })
+        rows.append(
+            {
+                "task": task,
+                "variant": variant,
+                "label": variant_label(variant),
+                "n": len(runs),
+                "mean": mean,
+                "std": float(np.std(x, ddof=1)) if len(x) >= 2 else NAN,
+                "iqm": float(iqm(x)),
+                "iqm_lo": lo,
+                "iqm_hi": hi,
+                "seed_mean": float(seed_mean),
+                "seed_std": float(seed_std),
+                "diff": mean - seed_mean,
+                "incomplete": len(incomplete),
+                "min_step": min(r.last_step for r in runs),
+                "steps": max(r.steps for r in runs),
+                "finals": [float(v) for v in x],
+                "seeds": [r.seed for r in runs],
+            }
+        )
     return rows
 
 
@@ -58,31 +69,40 @@ def _fmt(x: float, signed: bool = False) -> str:
 
 def table_caption(final_evals: int, n_bootstrap: int) -> str:
     last = "the evaluation at its last step" if final_evals == 1 else f"its last {final_evals} evaluations"
-    return (f"**Table 1.** Final evaluation return per task and variant. A run's *final* return is the mean of "
-            f"`eval/return_mean` over {last}; the table gives the mean (sample std, ddof = 1) of the final "
-            f"returns over the n seeds and their IQM (interquartile mean, the 25%-trimmed mean) with a 95% "
-            f"percentile-bootstrap CI over seeds ({n_bootstrap} resamples). \"Seed report\" is the seed "
-            f"report's mean (std) on MuJoCo -v3 at 1e6 steps (no std was reported for UCB), shown only for runs "
-            f"configured for 1e6 steps (– otherwise); it was run on -v3 environments, so differences at other "
-            f"environment versions are not like-for-like. {INCOMPLETE_MARK} = at least one seed stopped before its "
-            f"configured steps (see the notes below the table).")
+    return (
+        f"**Table 1.** Final evaluation return per task and variant. A run's *final* return is the mean of "
+        f"`eval/return_mean` over {last}; the table gives the mean (sample std, ddof = 1) of the final "
+        f"returns over the n seeds and their IQM (interquartile mean, the 25%-trimmed mean) with a 95% "
+        f'percentile-bootstrap CI over seeds ({n_bootstrap} resamples). "Seed report" is the seed '
+        f"report's mean (std) on MuJoCo -v3 at 1e6 steps (no std was reported for UCB), shown only for runs "
+        f"configured for 1e6 steps (– otherwise); it was run on -v3 environments, so differences at other "
+        f"environment versions are not like-for-like. {INCOMPLETE_MARK} = at least one seed stopped before its "
+        f"configured steps (see the notes below the table)."
+    )
 
 
 def table_markdown(rows: list[dict], final_evals: int, n_bootstrap: int) -> str:
-    lines = [table_caption(final_evals, n_bootstrap), "",
-             "| Task | Variant | n | Final mean (std) | IQM [95% CI] | Seed report (-v3, 1e6) | Ours − seed |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+    lines = [
+        table_caption(final_evals, n_bootstrap),
+        "",
+        "| Task | Variant | n | Final mean (std) | IQM [95% CI] | Seed report (-v3, 1e6) | Ours − seed |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
     notes = []
     for r in rows:
         cell = f"{_fmt(r['mean'])} ({_fmt(r['std'])})"
         if r["incomplete"]:
             cell += f" {INCOMPLETE_MARK}"
-            notes.append(f"{INCOMPLETE_MARK} {r['task']} / {r['label']}: {r['incomplete']} of {r['n']} seeds "
-                         f"incomplete; lowest last evaluation at step {r['min_step']} of {r['steps']}.")
+            notes.append(
+                f"{INCOMPLETE_MARK} {r['task']} / {r['label']}: {r['incomplete']} of {r['n']} seeds "
+                f"incomplete; lowest last evaluation at step {r['min_step']} of {r['steps']}."
+            )
         ci = DASH if not math.isfinite(r["iqm_lo"]) else f"{_fmt(r['iqm_lo'])}, {_fmt(r['iqm_hi'])}"
         seed = _fmt(r["seed_mean"]) + (f" ({_fmt(r['seed_std'])})" if math.isfinite(r["seed_std"]) else "")
-        lines.append(f"| {r['task']} | {r['label']} | {r['n']} | {cell} | {_fmt(r['iqm'])} [{ci}] | {seed} | "
-                     f"{_fmt(r['diff'], signed=True)} |")
+        lines.append(
+            f"| {r['task']} | {r['label']} | {r['n']} | {cell} | {_fmt(r['iqm'])} [{ci}] | {seed} | "
+            f"{_fmt(r['diff'], signed=True)} |"
+        )
     if not rows:
         lines.append("| – | – | 0 | – | – | – | – |")
     if notes:
@@ -90,8 +110,23 @@ def table_markdown(rows: list[dict], final_evals: int, n_bootstrap: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-CSV_COLUMNS = ("task", "variant", "label", "n", "mean", "std", "iqm", "iqm_lo", "iqm_hi", "seed_mean", "seed_std",
-               "diff", "incomplete", "min_step", "steps")
+CSV_COLUMNS = (
+    "task",
+    "variant",
+    "label",
+    "n",
+    "mean",
+    "std",
+    "iqm",
+    "iqm_lo",
+    "iqm_hi",
+    "seed_mean",
+    "seed_std",
+    "diff",
+    "incomplete",
+    "min_step",
+    "steps",
+)
 
 
 def write_table_csv(rows: list[dict], path: Path) -> None:
@@ -122,8 +157,16 @@ def write_evaluations_csv(groups: dict[tuple[str, str], list[Run]], path: Path) 
             for r in runs:
                 for step, ret in zip(*r.series[EVAL_COL]):
                     wall = r.wall.get(int(step))
-                    w.writerow([task, variant, "" if r.seed is None else r.seed, int(step), repr(float(ret)),
-                                "" if wall is None else f"{wall:.1f}"])
+                    w.writerow(
+                        [
+                            task,
+                            variant,
+                            "" if r.seed is None else r.seed,
+                            int(step),
+                            repr(float(ret)),
+                            "" if wall is None else f"{wall:.1f}",
+                        ]
+                    )
 
 
 def parse_thresholds(items) -> dict[str, float]:
@@ -137,8 +180,10 @@ def parse_thresholds(items) -> dict[str, float]:
         except ValueError:
             ok = False
         if not ok:
-            raise ConfigError(f"Invalid --threshold {item!r}: write ENV=RETURN, e.g. --threshold Hopper-v5=1000 "
-                              "(repeat the option for several tasks).")
+            raise ConfigError(
+                f"Invalid --threshold {item!r}: write ENV=RETURN, e.g. --threshold Hopper-v5=1000 "
+                "(repeat the option for several tasks)."
+            )
         out[env.strip()] = x
     return out
 
@@ -160,28 +205,43 @@ def threshold_rows(groups: dict[tuple[str, str], list[Run]], thresholds: dict[st
         per = [(r.seed, first_reach(r, thresholds[task]), r.last_step) for r in runs]
         hits = [s for _, s, _ in per if s is not None]
         walls = [r.wall.get(s) for r, (_, s, _) in zip(runs, per) if s is not None]
-        rows.append({"task": task, "variant": variant, "label": variant_label(variant),
-                     "threshold": thresholds[task], "n": len(runs), "reached": len(hits),
-                     "median_steps": float(np.median(hits)) if hits else NAN,
-                     "median_wall_s": float(np.median(walls)) if hits and None not in walls else NAN,
-                     "per_seed": per})
+        rows.append(
+            {
+                "task": task,
+                "variant": variant,
+                "label": variant_label(variant),
+                "threshold": thresholds[task],
+                "n": len(runs),
+                "reached": len(hits),
+                "median_steps": float(np.median(hits)) if hits else NAN,
+                "median_wall_s": float(np.median(walls)) if hits and None not in walls else NAN,
+                "per_seed": per,
+            }
+        )
     return rows
 
 
 def threshold_markdown(rows: list[dict]) -> str:
-    lines = ["**Steps to return.** Environment steps until an evaluation (`eval/return_mean`) first reaches the "
-             "threshold: median over the seeds that reached it, and each seed's step (– = not reached by its "
-             "last evaluation, given in brackets). Wall time is each run's own training wall clock from its "
-             "`wall.csv` and compares nothing across runs that shared a machine with other work.", "",
-             "| Task | Threshold | Variant | reached | median steps | median wall (min) | per seed |",
-             "|---|---:|---|---:|---:|---:|---|"]
+    lines = [
+        "**Steps to return.** Environment steps until an evaluation (`eval/return_mean`) first reaches the "
+        "threshold: median over the seeds that reached it, and each seed's step (– = not reached by its "
+        "last evaluation, given in brackets). Wall time is each run's own training wall clock from its "
+        "`wall.csv` and compares nothing across runs that shared a machine with other work.",
+        "",
+        "| Task | Threshold | Variant | reached | median steps | median wall (min) | per seed |",
+        "|---|---:|---|---:|---:|---:|---|",
+    ]
     for r in rows:
-        seeds = ", ".join(f"{s}: {DASH if hit is None else hit}" + ("" if hit is not None else f" [{last}]")
-                          for s, hit, last in r["per_seed"])
+        seeds = ", ".join(
+            f"{s}: {DASH if hit is None else hit}" + ("" if hit is not None else f" [{last}]")
+            for s, hit, last in r["per_seed"]
+        )
         wall = DASH if not math.isfinite(r["median_wall_s"]) else f"{r['median_wall_s'] / 60:.1f}"
         steps = DASH if not math.isfinite(r["median_steps"]) else f"{r['median_steps']:.0f}"
-        lines.append(f"| {r['task']} | {r['threshold']:g} | {r['label']} | {r['reached']}/{r['n']} | {steps} | "
-                     f"{wall} | {seeds} |")
+        lines.append(
+            f"| {r['task']} | {r['threshold']:g} | {r['label']} | {r['reached']}/{r['n']} | {steps} | "
+            f"{wall} | {seeds} |"
+        )
     if not rows:
         lines.append("| – | – | – | – | – | – | no run of a task with a threshold |")
     return "\n".join(lines) + "\n"
