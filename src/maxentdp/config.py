@@ -62,7 +62,7 @@ PRESETS = {
     "paper": {},
     # The paper's algorithm, networks, batch and update ratio with the cheaper estimators that the
     # fidelity table of benchmarks/RESULTS.md ("lite") says lose least for their cost (measured on a
-    # trained Hopper-v5 policy; the update is ~12x cheaper than paper's on HalfCheetah-v5); for 1e5-step
+    # trained Hopper-v5 policy; the same section times its update against paper's); for 1e5-step
     # MuJoCo runs on a CPU. Warm-up 5k steps (of a 1e5 budget) and evaluation/checkpoints every 5k.
     "lite": dict(
         start_steps=5_000,

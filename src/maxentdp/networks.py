@@ -70,7 +70,7 @@ def exp_bounded(x):
     float32), e^r by its degree-6 Taylor polynomial (remainder |r|^7 / 7! < 1.2e-7), and 2^k added to
     the exponent bits (k in [-116, 29] keeps the result a normal float). XLA's general ``exp`` spends
     more on the range checks this bounded input does not need; inside the paper update this version
-    makes the update 4-7 % cheaper on a 2-core CPU (benchmarks/RESULTS.md). Its derivative is e^x.
+    makes the update cheaper on a CPU (measured in benchmarks/RESULTS.md). Its derivative is e^x.
     Outside [-80, 20] the result is wrong: callers clip (a NaN input gives garbage, so :func:`mish`
     keeps NaN through its ``x`` terms).
     """
@@ -224,8 +224,8 @@ def critic_head(params: list, h0, act, loop: bool = False):
 
     ``loop=False`` maps the members with ``vmap`` (one batched matrix product per layer); ``loop=True``
     applies them one after the other (E plain products per layer). Same values; on a CPU XLA's plain
-    products are faster than its batched one (QNE over 256 x 500 candidates with 2 critics: 165 vs
-    191 ms, ``benchmarks/RESULTS.md``), so the agent loops there.
+    products are faster than its batched one (measured for QNE's candidates in ``benchmarks/RESULTS.md``),
+    so the agent loops there.
     """
 
     def one(p, h):
