@@ -106,6 +106,7 @@ def test_the_configuration_and_the_registry_import_no_jax():
     code = (
         "import sys, maxentdp.config, maxentdp.policies as p; "
         "assert not any(m == 'jax' or m.startswith('jax.') for m in sys.modules), 'jax imported'; "
-        "assert maxentdp.config.Config.__dataclass_fields__['algo'].metadata['choices'] == tuple(p.POLICIES)"
+        "algo = [o for o in maxentdp.config.options() if o.name == 'algo'][0]; "
+        "assert algo.choices == tuple(p.POLICIES) and set(algo.choices) == {'maxentdp', 'sac'}, algo.choices"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
