@@ -1,9 +1,40 @@
 import os
+import shutil
 import sys
+import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "envs"))
 os.environ["PYTHONPATH"] = os.pathsep.join([os.path.join(HERE, "envs"), os.environ.get("PYTHONPATH", "")])
+
+
+def pytest_configure(config):
+    """One persistent JAX compilation cache for the run, its subprocesses and the next runs.
+
+    Most of the suite's time is XLA compiling the same tiny agents again, in test after test and in every
+    training subprocess; with the cache, each distinct computation is compiled once and then read from disk
+    (a cached executable is the one XLA would compile, so results are unchanged). It lives in pytest's cache
+    directory (`.pytest_cache/d/jax-compilation`, kept between runs: the edit-test loop reuses it), or in a
+    temporary directory removed at the end when pytest's cache is off (`-p no:cacheprovider`). An existing
+    `JAX_COMPILATION_CACHE_DIR` is respected; set it empty to run without a cache.
+    """
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        if getattr(config, "cache", None) is not None:
+            path = str(config.cache.mkdir("jax-compilation"))
+        else:
+            path = tempfile.mkdtemp(prefix="maxentdp-jax-cache-")
+            config.add_cleanup(lambda: shutil.rmtree(path, ignore_errors=True))
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    # Cache every computation, however small or quick to compile (the defaults skip those under 1 s).
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+    if "jax" in sys.modules:  # imported before this hook (a plugin): its flags were read already
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"] or None)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
 
 # Tiny networks and budgets: the command line and the trainer are exercised end to end in seconds.
 TINY_ARGS = [

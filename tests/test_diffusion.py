@@ -185,7 +185,7 @@ def test_logprob_shapes_and_uniform_limit(d):
     mid = dfn.log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 20, "midpoint")
     assert mid.shape == (4, 64)
     assert abs(float(mid.mean()) - true) < 0.03 * d
-    paper = dfn.log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 1000, "paper")
+    paper = dfn.log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 200, "paper")  # its bias: 0.007 (d=1)
     assert paper.shape == (4, 64)
     assert abs(float(paper.mean()) - true) < 0.02 * d
     # each action's own estimate, with more noise samples: only Monte Carlo noise is left around -d log 2

@@ -71,6 +71,7 @@ def steps_logged(run_dir):
     return [int(r["step"]) for r in csv.DictReader(open(run_dir / "metrics.csv"))]
 
 
+@pytest.mark.slow  # real sweep and trial processes, SIGKILL-ed and rerun
 def test_local_sweep_killed_midway_resumes_retries_and_skips(tmp_path):
     exp, runs = experiment(tmp_path, extra=CRASH), tmp_path / "runs"
     base = runs / "tiny"
@@ -139,6 +140,7 @@ def test_sweep_bad_input_is_one_paragraph(tmp_path, capsys):
     assert "Unknown experiment 'nope'" in err and "--parallel=0" in err and "Traceback" not in err
 
 
+@pytest.mark.slow  # a local Ray instance and real trial processes, SIGTERM-ed and rerun
 def test_ray_sweep_stopped_midway_resumes(tmp_path):
     pytest.importorskip("ray")
     # Long enough trials (3000 tiny steps) that the stop lands midway: at 1000 steps one trial once finished
@@ -191,6 +193,7 @@ def test_ray_sweep_stopped_midway_resumes(tmp_path):
     assert (tmp_path / "report" / "fig1_learning_curves.png").stat().st_size > 1000
 
 
+@pytest.mark.slow  # two real sweeps, each starting a training process
 def test_vectorized_seeds_sweep_and_group_resume(tmp_path):
     exp, runs = experiment(tmp_path, steps=200), tmp_path / "runs"
     group = runs / "tiny" / "InvertedPendulum-v5" / "vanilla"
