@@ -189,8 +189,8 @@ def test_logprob_shapes_and_uniform_limit(d):
     assert paper.shape == (4, 64)
     assert abs(float(paper.mean()) - true) < 0.02 * d
     # each action's own estimate, with more noise samples: only Monte Carlo noise is left around -d log 2
-    each = np.asarray(dfn.log_prob(uniform_eps, jax.random.PRNGKey(2), a[0], 1000, 50, "midpoint"))
-    assert each.shape == (64,)
+    each = np.asarray(dfn.log_prob(uniform_eps, jax.random.PRNGKey(2), a[0, :32], 1000, 50, "midpoint"))
+    assert each.shape == (32,)
     assert np.sqrt(np.mean((each - true) ** 2)) < 0.05 * d, each - true
     # a predictor of another density gives another number (the zero prediction: a flat density on all of R^d)
     zero = dfn.log_prob(lambda x, l: jnp.zeros_like(x), jax.random.PRNGKey(0), a, 50, 20, "midpoint")

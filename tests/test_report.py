@@ -1,6 +1,7 @@
 """`maxentdp report` on synthetic run directories with known numbers: table, CSV, figures, safety, CLI."""
 
 import csv
+import dataclasses
 import functools
 import itertools
 import json
@@ -64,7 +65,8 @@ def make_run(root: Path, rel: str, evals, steps: int = None, trial: dict = None,
     (run / "config.json").write_text(json.dumps(info, indent=1))
     if trial is not None:
         (run / "trial.json").write_text(json.dumps(trial))
-    cols = columns(cfg)
+    # the task and the budget change no column: runs of one variant share one trace of the update
+    cols = columns(dataclasses.replace(cfg, env=Config().env, steps=Config().steps))
     ev = dict(evals)
     with open(run / "metrics.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols, restval="")

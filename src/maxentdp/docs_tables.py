@@ -6,6 +6,7 @@ options table and ``--write`` rewrites every copy."""
 
 from __future__ import annotations
 
+import functools
 import typing
 
 from .config import GROUPS, PRESETS, Config, options
@@ -109,7 +110,8 @@ _CONDITIONS = (
 )
 
 
-def metric_rows() -> list[tuple[str, str]]:
+@functools.cache  # a function of the code alone; it traces seven updates
+def metric_rows() -> tuple[tuple[str, str], ...]:
     """(column, when it is written) of every ``metrics.csv`` column after ``step``, in the file's order for
     a run with every option on, then the TensorBoard-only scalars. The columns are read off the code: the
     learner's update traced on abstract inputs (``jax.eval_shape``: nothing is computed) for the default
@@ -131,7 +133,7 @@ def metric_rows() -> list[tuple[str, str]]:
             when.setdefault(c, f"with `--algo {algo}`")
     everything = columns(**{k: v for _, o in _CONDITIONS for k, v in o.items()})
     order = everything + [c for c in when if c not in everything]
-    return [(c, when[c]) for c in order] + [(c, "TensorBoard only") for c in trainer.TB_ONLY_METRICS]
+    return tuple((c, when[c]) for c in order) + tuple((c, "TensorBoard only") for c in trainer.TB_ONLY_METRICS)
 
 
 def metrics_table(algorithm_link: str = "docs/algorithm.md") -> str:
