@@ -7,6 +7,10 @@ import pytest
 
 from maxentdp import diffusion as dfn
 
+# Eq. 7 compiled as one program, as training runs it: op by op, most of these tests' time went into compiling each
+# primitive for each shape (the numbers agree to float rounding).
+log_prob = jax.jit(dfn.log_prob, static_argnums=(0, 3, 4, 5), static_argnames="map_steps")
+
 # ---------------------------------------------------------------------------------------------
 # Closed-form helpers: a Gaussian policy N(mu, sig^2 I) well inside the box. Its noisy marginals
 # are N(sqrt(ab) mu, (ab sig^2 + 1 - ab) I), so the optimal noise prediction is
@@ -88,7 +92,7 @@ def test_logprob_paper_rule_converges_as_T_grows(sig, d):
     true = gauss_logpdf(np.asarray(a), np.asarray(mu), sig).mean()
     bias = []
     for T in (20, 50, 200, 1000):
-        est = dfn.log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, T, "paper")
+        est = log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, T, "paper")
         bias.append(abs(float(est.mean()) - true))
     assert bias[0] > 0.1  # the known bias of the one-end rule at T = 20 ...
     assert all(b1 > b2 for b1, b2 in zip(bias, bias[1:])), bias  # ... shrinks as T grows ...
@@ -100,8 +104,8 @@ def test_logprob_midpoint_rule_is_accurate_at_T20(sig, d):
     mu = jnp.full((d,), -0.1)
     a = policy_samples(mu, sig, 256)
     true = gauss_logpdf(np.asarray(a), np.asarray(mu), sig).mean()
-    mid = dfn.log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, 20, "midpoint").mean()
-    paper = dfn.log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, 20, "paper").mean()
+    mid = log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, 20, "midpoint").mean()
+    paper = log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, 20, "paper").mean()
     assert abs(float(mid) - true) < 0.06 * d
     assert abs(float(mid) - true) < abs(float(paper) - true)
 
@@ -111,8 +115,8 @@ def test_logprob_narrow_policy_sigma_0p1_d2():
     mu, sig = jnp.array([0.2, -0.1]), 0.1
     a = policy_samples(mu, sig, 512)
     true = gauss_logpdf(np.asarray(a), np.asarray(mu), sig).mean()
-    paper = float(dfn.log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, 20, "paper").mean())
-    mid = float(dfn.log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, 20, "midpoint").mean())
+    paper = float(log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, 20, "paper").mean())
+    mid = float(log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(0), a, 50, 20, "midpoint").mean())
     assert true - paper > 0.5
     assert abs(mid - true) < 0.05
 
@@ -123,7 +127,7 @@ def test_logprob_monte_carlo_error_shrinks_with_N():
     true = gauss_logpdf(np.asarray(a), np.asarray(mu), sig)
     errs = []
     for N in (4, 50, 400):
-        est = np.asarray(dfn.log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(5), a, N, 200, "midpoint"))
+        est = np.asarray(log_prob(gauss_eps(mu, sig), jax.random.PRNGKey(5), a, N, 200, "midpoint"))
         errs.append(np.sqrt(np.mean((est - true) ** 2)))
     assert errs[0] > errs[1] > errs[2], errs
     assert errs[2] < 0.1
@@ -172,7 +176,7 @@ def test_uniform_noise_prediction_is_the_truncated_normal_mean():
         ab = float(jax.nn.sigmoid(jnp.float32(lsnr)))
         lo, hi = (a_t - np.sqrt(ab)) / np.sqrt(1 - ab), (a_t + np.sqrt(ab)) / np.sqrt(1 - ab)
         ref = stats.truncnorm(lo.astype(np.float64), hi.astype(np.float64)).mean()
-        got = np.asarray(uniform_eps(jnp.asarray(a_t), jnp.float32(lsnr)))
+        got = np.asarray(jax.jit(uniform_eps)(jnp.asarray(a_t), jnp.float32(lsnr)))
         np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4, err_msg=f"log-SNR {lsnr}")
 
 
@@ -182,18 +186,18 @@ def test_logprob_shapes_and_uniform_limit(d):
     # -d log 2, at every action (the identity of docs/algorithm.md §6 holds pointwise), over leading batch axes.
     true = -d * np.log(2.0)
     a = jax.random.uniform(jax.random.PRNGKey(1), (4, 64, d), minval=-0.9, maxval=0.9)
-    mid = dfn.log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 20, "midpoint")
+    mid = log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 20, "midpoint")
     assert mid.shape == (4, 64)
     assert abs(float(mid.mean()) - true) < 0.03 * d
-    paper = dfn.log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 200, "paper")  # its bias: 0.007 (d=1)
+    paper = log_prob(uniform_eps, jax.random.PRNGKey(0), a, 50, 200, "paper")  # its bias: 0.007 (d=1)
     assert paper.shape == (4, 64)
     assert abs(float(paper.mean()) - true) < 0.02 * d
     # each action's own estimate, with more noise samples: only Monte Carlo noise is left around -d log 2
-    each = np.asarray(dfn.log_prob(uniform_eps, jax.random.PRNGKey(2), a[0, :32], 1000, 50, "midpoint"))
+    each = np.asarray(log_prob(uniform_eps, jax.random.PRNGKey(2), a[0, :32], 1000, 50, "midpoint"))
     assert each.shape == (32,)
     assert np.sqrt(np.mean((each - true) ** 2)) < 0.05 * d, each - true
     # a predictor of another density gives another number (the zero prediction: a flat density on all of R^d)
-    zero = dfn.log_prob(lambda x, l: jnp.zeros_like(x), jax.random.PRNGKey(0), a, 50, 20, "midpoint")
+    zero = log_prob(lambda x, l: jnp.zeros_like(x), jax.random.PRNGKey(0), a, 50, 20, "midpoint")
     assert float(zero.mean()) - true < -0.3 * d
 
 

@@ -20,12 +20,12 @@ def test_fast_preset_learns_pendulum(tmp_path):
     assert s["last_eval_return"] > THRESHOLD, s
 
 
-# SAC baseline, fast preset, InvertedPendulum-v5: seeds 0, 1, 2 measured on 2026-12-14 scored 69, 59, 61
-# at 4-5k steps and 1000, 1000, 1000 at 20k steps (seed 2 was still at 395 at 15k).
+# SAC baseline, fast preset, Pendulum-v1, 5,000 steps: seeds 0, 1, 2 measured on 2026-12-18 reached -229, -100,
+# -146 at step 5,000 (and -1442, -1368, -1380 at step 2,000). Until then this test ran InvertedPendulum-v5 for
+# 20,000 steps (seeds 0, 1, 2: 1000 each), the suite's longest test; the SAC study runs of
+# benchmarks/RESULTS.md ("mujoco-100k") are the MuJoCo evidence now.
 @pytest.mark.slow
-def test_sac_baseline_learns_inverted_pendulum(tmp_path):
-    cfg = make_config(
-        "fast", env="InvertedPendulum-v5", algo="sac", steps=20000, eval_every=5000, seed=0, updates_per_step=1
-    )
+def test_sac_baseline_learns_pendulum(tmp_path):
+    cfg = make_config("fast", env="Pendulum-v1", algo="sac", steps=5000, eval_every=1000, seed=0, updates_per_step=1)
     s = train(cfg, tmp_path / "run", progress=False, quiet=True)
-    assert s["last_eval_return"] >= 900, s
+    assert s["last_eval_return"] > THRESHOLD, s
