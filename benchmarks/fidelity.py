@@ -1,11 +1,11 @@
 """How much the cheap estimators lose, measured on a trained policy (issue 12).
 
-    python benchmarks/fidelity.py --run-dir RUN [--states 64] [--json]
+    python benchmarks/fidelity.py --run-dir RUN [--states 64] [--target-only] [--json]
 
 ``RUN`` is a run directory of a real training run (Hopper-v5 or HalfCheetah-v5, say): its newest
 checkpoint gives the trained noise network and target critics, and its replay buffer the states.
 States are drawn from the newest ``--recent`` transitions (where the policy now goes), and the
-actions are the policy's own samples a ~ pi(.|s), as in the critic target. Three measurements:
+actions are the policy's own samples a ~ pi(.|s), as in the critic target. Four measurements:
 
 1. **log pi (seed Eq. 7)** for each (rule, N, T) of a grid that includes the paper's (paper rule,
    N = 50, T = 20), against a reference: the midpoint rule at ``--ref-T`` grid steps and
@@ -28,7 +28,18 @@ actions are the policy's own samples a ~ pi(.|s), as in the critic target. Three
    exp(Q/alpha)); the effective sample size 1 / sum w^2 of the softmax weights, and the largest weight.
    The reference's own noise is shown by a second, independent K = 8192 estimate; the rows are
    measured against the mean of the two.
-3. **Cost**: the jitted time of each estimate at the update's batch (``--batch``, 256) and its share
+3. **The target itself: how far the policy is from exp(Q/alpha)** (``--target-samples`` M; 0 skips it).
+   Per state, the Boltzmann policy p(a|s) = exp(Q(s,a)/alpha) / Z(s) on the action box, with Q the
+   critic target's ensemble rule as in QNE (the min of the target critics), by self-normalised importance
+   sampling from M uniform actions: log Z = logsumexp(Q/alpha) - log M + d log 2, its entropy
+   H(p) = log Z - E_p[Q]/alpha, and the effective sample size of those weights (a small ESS means the
+   estimate rests on a few actions: then H(p) is too low and log Z too low). Against it the policy's own
+   entropy H(pi) = -E log pi (the log pi reference of 1. at the policy's actions) and the divergence
+   KL(pi || p) = E_pi[log pi - Q/alpha] + log Z >= 0, the quantity MaxEntDP's policy update drives down
+   (0: the diffusion policy is the Boltzmann policy of its critic). Shown to have converged by an
+   independent draw of M and a draw of M/8. With ``--target-only`` (only this table) the run may also be
+   a SAC run: its log pi is exact and its Q the online critics' min, which its policy loss uses.
+4. **Cost**: the jitted time of each estimate at the update's batch (``--batch``, 256) and its share
    of the paper preset's whole update, timed in the same process.
 """
 
@@ -86,11 +97,27 @@ def _timed(f, *args, reps: int = 7) -> float:
     return statistics.median(ts)
 
 
+def boltzmann_estimate(q, d: int):
+    """p(a) = exp(q(a)) / Z on the box [-1, 1]^d, by self-normalised importance sampling from M uniform
+    actions, given q at those actions (..., M): w = softmax(q), log Z = logsumexp(q) - log M + d log 2,
+    E_p[q] = sum w q, entropy H(p) = log Z - E_p[q], ESS = 1 / sum w^2. Returns (H, log Z, ESS, E_p[q]).
+    The estimate of H is d log 2 - (log M - H(w)), never above the uniform policy's d log 2."""
+    m = q.shape[-1]
+    lse = jax.scipy.special.logsumexp(q, axis=-1)
+    w = jnp.exp(q - lse[..., None])
+    log_z = lse - jnp.log(float(m)) + d * jnp.log(2.0)
+    mean_q = jnp.sum(w * q, axis=-1)
+    return log_z - mean_q, log_z, 1.0 / jnp.sum(w**2, axis=-1), mean_q
+
+
 class Fidelity:
-    def __init__(self, run_dir: Path, n_states: int, recent: int, seed: int):
+    def __init__(self, run_dir: Path, n_states: int, recent: int, seed: int, target_only: bool = False):
         cfg = read_run_config(run_dir).resolved()
-        if cfg.algo != "maxentdp":
-            raise SystemExit(f"{run_dir} is a {cfg.algo} run; fidelity needs a diffusion-policy (maxentdp) run.")
+        if cfg.algo != "maxentdp" and not target_only:
+            raise SystemExit(
+                f"{run_dir} is a {cfg.algo} run: the log pi and QNE tables measure the diffusion policy's "
+                "estimators and need a maxentdp run. Pass --target-only to measure its policy against exp(Q/alpha)."
+            )
         env = envs.make_env(cfg.env)
         self.obs_dim, self.act_dim = envs.env_dims(env)
         env.close()
@@ -108,6 +135,8 @@ class Fidelity:
         with nets.matmul_precision("float32"):
             self.act = jax.jit(self.agent.policy.sample)(self.state.actor, self.obs, jax.random.fold_in(self.key, 1))
         self.alpha = float(jnp.exp(self.state.log_alpha))
+        # the Q that the policy update targets: QNE's weights use the target critics, SAC's loss the online ones
+        self.policy_critic = self.state.critic_target if cfg.algo == "maxentdp" else self.state.critic
 
     # --- log pi --------------------------------------------------------------------------------
     def _logp_fn(self, N: int, T: int, rule: str):
@@ -128,7 +157,7 @@ class Fidelity:
     def logp(self, N, T, rule, key):
         return np.asarray(self._logp_fn(N, T, rule)(self.state.actor, self.obs, self.act, key), np.float64)
 
-    def logprob_table(self, ref_N: int, ref_T: int, reps: int) -> dict:
+    def logprob_table(self, ref_N: int, ref_T: int, reps: int, grid=LOGPROB_GRID) -> dict:
         k = jax.random.fold_in(self.key, 2)
         ref_fn = self._logp_fn(ref_N, ref_T, "midpoint")
         ref = np.asarray(ref_fn(self.state.actor, self.obs, self.act, jax.random.fold_in(k, 0)), np.float64)
@@ -145,8 +174,9 @@ class Fidelity:
             "ref_vs_half_T_rms": float(np.sqrt(np.mean((half - ref) ** 2))),
         }
         ref = 0.5 * (ref + ref_b)
+        self.ref_logp = ref  # log pi of the policy's actions, for the target table
         rows = []
-        for rule, N, T in LOGPROB_GRID:
+        for rule, N, T in grid:
             f = self._logp_fn(N, T, rule)
             est = np.stack(
                 [
@@ -248,6 +278,72 @@ class Fidelity:
             )
         return out
 
+    # --- the target itself ------------------------------------------------------------------------
+    def _boltzmann_fn(self, M: int, chunk: int):
+        agent, d, alpha = self.agent, self.act_dim, self.alpha
+        qkey = jax.random.PRNGKey(0)  # the ensemble rule's subset (all critics at the defaults: their min)
+
+        def one(tparams, obs, a_pi, key):  # a single state
+            h = nets.critic_obs_features(tparams, obs[None])  # (E, 1, H)
+
+            def q_over_alpha(a):  # (n, d) -> (n,)
+                return agent.q_reduce(nets.critic_head(tparams, h, a, agent.loop_critics), qkey) / alpha
+
+            u = jax.random.uniform(key, (M // chunk, chunk, d), minval=-1.0, maxval=1.0)
+            entropy, log_z, ess, mean_q = boltzmann_estimate(jax.lax.map(q_over_alpha, u).reshape(-1), d)
+            return entropy, log_z, ess, q_over_alpha(a_pi[None])[0], mean_q
+
+        def f(tparams, obs, a_pi, keys):
+            with nets.matmul_precision("float32"):
+                return jax.lax.map(lambda x: one(tparams, *x), (obs, a_pi, keys))
+
+        return jax.jit(f)
+
+    def exact_logp(self) -> None:
+        """log pi of the policy's actions in closed form (the Gaussian policy), for the target table."""
+        with nets.matmul_precision("float32"):
+            f = jax.jit(self.agent.policy.log_prob)
+            self.ref_logp = np.asarray(f(self.state.actor, self.obs, self.act), np.float64)
+
+    def target_table(self, M: int, chunk: int = 4096) -> dict:
+        """Measurement 3 of the module docstring; needs ``logprob_table`` (its reference log pi) or, for a
+        Gaussian policy, ``exact_logp`` first."""
+        chunk = min(chunk, M)
+        if M % chunk:
+            raise SystemExit(f"--target-samples must be a multiple of {chunk}")
+        k, n = jax.random.fold_in(self.key, 4), self.obs.shape[0]
+        tp = self.policy_critic
+
+        def run(m, salt):
+            keys = jax.random.split(jax.random.fold_in(k, salt), n)
+            f = self._boltzmann_fn(m, min(chunk, m))
+            return [np.asarray(x, np.float64) for x in f(tp, self.obs, self.act, keys)]
+
+        h, log_z, ess, q_pi, mean_q = run(M, 1)
+        h_b, log_z_b, _, _, _ = run(M, 2)
+        h_small, _, _, _, _ = run(max(M // 8, 1), 3)
+        logp = self.ref_logp
+        kl = logp - q_pi + log_z  # per state, one policy action each: an unbiased draw of KL(pi || p)
+        se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x)))  # noqa: E731
+        return {
+            "samples": M,
+            "alpha": self.alpha,
+            "target_entropy_mean": float(h.mean()),
+            "target_entropy_se": se(h),
+            "target_entropy_independent_draw_rms": float(np.sqrt(np.mean((h - h_b) ** 2))),
+            "target_entropy_eighth_M_minus_M": float(np.mean(h_small - h)),
+            "log_z_independent_draw_rms": float(np.sqrt(np.mean((log_z - log_z_b) ** 2))),
+            "ess_median": float(np.median(ess)),
+            "ess_min": float(ess.min()),
+            "policy_entropy_mean": float(-logp.mean()),
+            "policy_entropy_se": se(logp),
+            "kl_mean": float(kl.mean()),
+            "kl_se": se(kl),
+            # how much lower the policy's actions score than the Boltzmann policy's average, in units of Q
+            "q_gap_mean": float(self.alpha * np.mean(mean_q - q_pi)),
+            "uniform_entropy": float(self.act_dim * np.log(2.0)),
+        }
+
     # --- cost ----------------------------------------------------------------------------------
     def cost_table(self, batch: int) -> dict:
         rng = np.random.default_rng(0)
@@ -298,18 +394,58 @@ def main() -> None:
     p.add_argument("--ref-K", type=int, default=8192)
     p.add_argument("--qne-draws", type=int, default=4, help="noise levels per state for QNE")
     p.add_argument("--qne-reps", type=int, default=16, help="independent draws per triple for QNE's bias")
+    p.add_argument(
+        "--target-samples", type=int, default=131072, help="uniform actions per state for exp(Q/alpha) (0: skip)"
+    )
     p.add_argument("--batch", type=int, default=256, help="batch of the cost measurement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-cost", action="store_true", help="skip the cost table (it compiles the paper's update)")
+    p.add_argument(
+        "--target-only",
+        action="store_true",
+        help="only the log pi reference and the target table (skips the log pi grid, QNE and the cost)",
+    )
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
-    fd = Fidelity(a.run_dir, a.states, a.recent, a.seed)
+    fd = Fidelity(a.run_dir, a.states, a.recent, a.seed, target_only=a.target_only)
     print(
         f"run {a.run_dir} | {fd.cfg.env} | checkpoint step {fd.step} | alpha {fd.alpha:.4g} | "
         f"{a.states} states from the newest {a.recent} transitions",
         flush=True,
     )
-    lp = fd.logprob_table(a.ref_N, a.ref_T, a.reps)
+    if fd.cfg.algo != "maxentdp":  # --target-only on a Gaussian policy: its log pi is exact
+        lp = None
+        fd.exact_logp()
+    else:
+        lp = fd.logprob_table(a.ref_N, a.ref_T, a.reps, grid=[] if a.target_only else LOGPROB_GRID)
+        _print_logprob(lp)
+    q = None if a.target_only else fd.qne_table(a.ref_K, a.qne_draws, a.qne_reps)
+    _print_qne(q)
+    tgt = fd.target_table(a.target_samples) if a.target_samples > 0 else None
+    if tgt is not None:
+        _print_target(tgt)
+    cost = None if a.no_cost or a.target_only else fd.cost_table(a.batch)
+    if cost is not None:
+        _print_cost(cost)
+    if a.json:
+        print(
+            json.dumps(
+                {
+                    "run_dir": str(a.run_dir),
+                    "env": fd.cfg.env,
+                    "step": fd.step,
+                    "alpha": fd.alpha,
+                    "states": a.states,
+                    "logprob": lp,
+                    "qne": q,
+                    "target": tgt,
+                    "cost": cost,
+                }
+            )
+        )
+
+
+def _print_logprob(lp: dict) -> None:
     c = lp["convergence"]
     print(
         f"\nlog pi reference: midpoint N={c['ref_N']} T={c['ref_T']}: mean {c['ref_mean']:.3f} nats "
@@ -324,7 +460,11 @@ def main() -> None:
             f"{r['rmse']:7.3f}",
             flush=True,
         )
-    q = fd.qne_table(a.ref_K, a.qne_draws, a.qne_reps)
+
+
+def _print_qne(q: dict | None) -> None:
+    if q is None:
+        return
     print(
         f"\nQNE reference: K={q['ref_K']} at alpha {q['alpha']:.4g} over {q['triples']} (s, a, t): second draw "
         f"rel. err median {q['ref_vs_independent_median']:.4f} mean {q['ref_vs_independent_mean']:.4f} "
@@ -343,24 +483,24 @@ def main() -> None:
             f"{r['ess_frac']:6.3f} {r['w_max_mean']:6.3f} {r['w_max_p90']:9.3f}",
             flush=True,
         )
-    cost = None if a.no_cost else fd.cost_table(a.batch)
-    if cost is not None:
-        _print_cost(cost)
-    if a.json:
-        print(
-            json.dumps(
-                {
-                    "run_dir": str(a.run_dir),
-                    "env": fd.cfg.env,
-                    "step": fd.step,
-                    "alpha": fd.alpha,
-                    "states": a.states,
-                    "logprob": lp,
-                    "qne": q,
-                    "cost": cost,
-                }
-            )
-        )
+
+
+def _print_target(t: dict) -> None:
+    print(
+        f"\nthe target exp(Q/alpha) at alpha {t['alpha']:.4g} from {t['samples']} uniform actions per state "
+        f"(ESS median {t['ess_median']:.1f}, min {t['ess_min']:.1f}; independent draw: entropy rms "
+        f"{t['target_entropy_independent_draw_rms']:.3f}, log Z rms {t['log_z_independent_draw_rms']:.3f}; "
+        f"M/8 minus M: entropy {t['target_entropy_eighth_M_minus_M']:+.3f})"
+    )
+    print(
+        f"  entropy of exp(Q/alpha) {t['target_entropy_mean']:.3f} +- {t['target_entropy_se']:.3f} nats | "
+        f"policy {t['policy_entropy_mean']:.3f} +- {t['policy_entropy_se']:.3f} | uniform {t['uniform_entropy']:.3f}"
+    )
+    print(
+        f"  KL(pi || exp(Q/alpha)/Z) {t['kl_mean']:.3f} +- {t['kl_se']:.3f} nats | "
+        f"E_p[Q] - Q(s, a~pi): {t['q_gap_mean']:.3f}",
+        flush=True,
+    )
 
 
 def _print_cost(cost: dict) -> None:

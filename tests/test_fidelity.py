@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,17 +42,15 @@ def test_fidelity_runs_on_a_checkpoint(tmp_path):
         "2",
         "--qne-reps",
         "2",
+        "--target-samples",
+        "8192",
         "--no-cost",
         "--json",
     ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import fidelity
-    finally:
-        sys.path.pop(0)
+    fidelity = _import_fidelity()
     assert out["env"] == "InvertedPendulum-v5" and out["step"] == 60 and out["cost"] is None
     rows = out["logprob"]["rows"]
     assert [(r["rule"], r["N"], r["T"]) for r in rows] == [tuple(g) for g in fidelity.LOGPROB_GRID]
@@ -64,3 +63,46 @@ def test_fidelity_runs_on_a_checkpoint(tmp_path):
         assert 1.0 - 1e-6 <= r["ess_mean"] <= r["K"] + 1e-6
         assert 1.0 / r["K"] - 1e-6 <= r["w_max_mean"] <= 1.0 + 1e-6
         assert r["rel_err_median"] >= 0 and r["rel_bias"] >= 0
+    t = out["target"]
+    assert t["samples"] == 8192 and t["alpha"] == out["alpha"]
+    assert 1.0 - 1e-6 <= t["ess_min"] <= t["ess_median"] <= 8192 + 1e-6
+    # no distribution on the box is broader than the uniform one; the estimate keeps that bound (see
+    # fidelity.boltzmann_estimate)
+    assert t["target_entropy_mean"] <= t["uniform_entropy"] + 1e-5
+    assert all(np.isfinite(t[k]) for k in ("kl_mean", "kl_se", "policy_entropy_mean", "q_gap_mean"))
+
+
+def test_boltzmann_estimate_matches_a_truncated_gaussian():
+    # q(a) = -||a - c||^2 / (2 s^2) on [-1, 1]^2: p = exp(q) / Z is a product of truncated normals, whose
+    # normaliser and entropy are closed forms (scipy, float64)
+    import jax
+    import jax.numpy as jnp
+    from scipy import stats
+
+    fidelity = _import_fidelity()
+    c, s, d = np.array([0.3, -0.5]), 0.25, 2
+    lo, hi = (-1 - c) / s, (1 - c) / s
+    true_h = float(np.sum(stats.truncnorm(lo, hi, loc=c, scale=s).entropy()))
+    true_log_z = float(np.sum(np.log(np.sqrt(2 * np.pi) * s * (stats.norm.cdf(hi) - stats.norm.cdf(lo)))))
+    u = jax.random.uniform(jax.random.PRNGKey(0), (3, 2**16, d), minval=-1.0, maxval=1.0)  # three draws at once
+    q = -jnp.sum((u - jnp.asarray(c)) ** 2, axis=-1) / (2 * s**2)
+    h, log_z, ess, mean_q = (np.asarray(x, np.float64) for x in fidelity.boltzmann_estimate(q, d))
+    assert h.shape == log_z.shape == ess.shape == (3,)
+    np.testing.assert_allclose(h, true_h, atol=0.02)
+    np.testing.assert_allclose(log_z, true_log_z, atol=0.02)
+    np.testing.assert_allclose(mean_q, true_log_z - true_h, atol=0.03)
+    # the ESS of M uniform proposals (density 2^-d): M / E_u[(p/u)^2] = M / (2^d int p^2), and per coordinate
+    # int p_i^2 = (Phi(sqrt2 hi) - Phi(sqrt2 lo)) / (2 sqrt(pi) s z_i^2), z_i = Phi(hi) - Phi(lo)
+    z = stats.norm.cdf(hi) - stats.norm.cdf(lo)
+    z2 = stats.norm.cdf(np.sqrt(2) * hi) - stats.norm.cdf(np.sqrt(2) * lo)
+    int_p2 = np.prod(z2 / (2 * np.sqrt(np.pi) * s * z**2))
+    np.testing.assert_allclose(ess, 2**16 / (2**d * int_p2), rtol=0.05)
+
+
+def _import_fidelity():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import fidelity
+    finally:
+        sys.path.pop(0)
+    return fidelity
