@@ -31,14 +31,17 @@ actions are the policy's own samples a ~ pi(.|s), as in the critic target. Four 
 3. **The target itself: how far the policy is from exp(Q/alpha)** (``--target-samples`` M; 0 skips it).
    Per state, the Boltzmann policy p(a|s) = exp(Q(s,a)/alpha) / Z(s) on the action box, with Q the
    critic target's ensemble rule as in QNE (the min of the target critics), by self-normalised importance
-   sampling from M uniform actions: log Z = logsumexp(Q/alpha) - log M + d log 2, its entropy
-   H(p) = log Z - E_p[Q]/alpha, and the effective sample size of those weights (a small ESS means the
-   estimate rests on a few actions: then H(p) is too low and log Z too low). Against it the policy's own
-   entropy H(pi) = -E log pi (the log pi reference of 1. at the policy's actions) and the divergence
-   KL(pi || p) = E_pi[log pi - Q/alpha] + log Z >= 0, the quantity MaxEntDP's policy update drives down
-   (0: the diffusion policy is the Boltzmann policy of its critic). Shown to have converged by an
-   independent draw of M and a draw of M/8. With ``--target-only`` (only this table) the run may also be
-   a SAC run: its log pi is exact and its Q the online critics' min, which its policy loss uses.
+   sampling (``adaptive_boltzmann``: M uniform actions, then ``--target-stages`` - 1 stages that draw M
+   actions from a box-truncated normal fitted to the last stage's weights, mixed with 10 % uniform ones):
+   log Z, the entropy H(p) = log Z - E_p[Q]/alpha, and the effective sample size of the last stage's
+   weights (a small ESS means the estimate rests on a few actions and measures the sample, not p: at an ESS
+   of 1 the entropy comes out near d log 2 - log M whatever p is).
+   Against it the policy's own entropy H(pi) = -E log pi (the log pi reference of 1. at the policy's
+   actions) and the divergence KL(pi || p) = E_pi[log pi - Q/alpha] + log Z >= 0, the quantity MaxEntDP's
+   policy update drives down (0: the diffusion policy is the Boltzmann policy of its critic), and the Q gap
+   E_p[Q] - E_pi[Q]. Shown to have converged by an independent draw of M and a draw of M/8.
+   With ``--target-only`` (only this table) the run may also be a SAC run: its log pi is exact and its Q
+   the online critics' min, which its policy loss uses.
 4. **Cost**: the jitted time of each estimate at the update's batch (``--batch``, 256) and its share
    of the paper preset's whole update, timed in the same process.
 """
@@ -97,17 +100,59 @@ def _timed(f, *args, reps: int = 7) -> float:
     return statistics.median(ts)
 
 
-def boltzmann_estimate(q, d: int):
-    """p(a) = exp(q(a)) / Z on the box [-1, 1]^d, by self-normalised importance sampling from M uniform
-    actions, given q at those actions (..., M): w = softmax(q), log Z = logsumexp(q) - log M + d log 2,
-    E_p[q] = sum w q, entropy H(p) = log Z - E_p[q], ESS = 1 / sum w^2. Returns (H, log Z, ESS, E_p[q]).
-    The estimate of H is d log 2 - (log M - H(w)), never above the uniform policy's d log 2."""
-    m = q.shape[-1]
-    lse = jax.scipy.special.logsumexp(q, axis=-1)
-    w = jnp.exp(q - lse[..., None])
-    log_z = lse - jnp.log(float(m)) + d * jnp.log(2.0)
+def boltzmann_estimate(q, log_proposal):
+    """p(a) = exp(q(a)) / Z on the box [-1, 1]^d by self-normalised importance sampling, given q and the
+    proposal's log density at M actions drawn from it (..., M): w = softmax(q - log proposal),
+    log Z = logsumexp(q - log proposal) - log M, E_p[q] = sum w q, entropy H(p) = log Z - E_p[q],
+    ESS = 1 / sum w^2. Returns (H, log Z, ESS, E_p[q]). From uniform actions (log proposal = -d log 2) the
+    estimate of H is d log 2 - (log M - H(w)), never above the uniform policy's d log 2."""
+    m, r = q.shape[-1], q - log_proposal
+    lse = jax.scipy.special.logsumexp(r, axis=-1)
+    w = jnp.exp(r - lse[..., None])
+    log_z = lse - jnp.log(float(m))
     mean_q = jnp.sum(w * q, axis=-1)
     return log_z - mean_q, log_z, 1.0 / jnp.sum(w**2, axis=-1), mean_q
+
+
+def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share: float = 0.1, chunk: int = 4096):
+    """``boltzmann_estimate`` of exp(q) for one state with a proposal adapted to it (adaptive importance
+    sampling): stage 0 draws M uniform actions; each later stage fits a diagonal normal, truncated to the box,
+    to the previous stage's weighted actions (mean, and the standard deviation widened 1.5x but at most 4x
+    narrower than the previous stage's proposal)
+    and draws M actions from the mixture ``uniform_share`` x uniform + the rest x that normal (the uniform part
+    keeps every region of the box covered). The last stage's estimate is returned, with its ESS: where p is
+    narrow (HalfCheetah's 6 dimensions), uniform actions alone leave an ESS near 1, and their entropy
+    estimate is then about d log 2 - log M whatever p is. ``q_fn``: (n, d) -> (n,)."""
+    log_u = -d * jnp.log(2.0)
+
+    def q_all(a):  # (M, d) -> (M,), ``chunk`` actions at a time
+        c = min(chunk, M)
+        return jax.lax.map(q_fn, a.reshape(M // c, c, d)).reshape(M)
+
+    def log_tn(a, mu, sd):  # log density of the box-truncated diagonal normal
+        lo, hi = (-1.0 - mu) / sd, (1.0 - mu) / sd
+        mass = jax.scipy.special.ndtr(hi) - jax.scipy.special.ndtr(lo)
+        z = (a - mu) / sd
+        return jnp.sum(-0.5 * z**2 - jnp.log(sd * jnp.sqrt(2 * jnp.pi) * jnp.maximum(mass, 1e-30)), axis=-1)
+
+    keys = jax.random.split(key, stages)
+    a = jax.random.uniform(keys[0], (M, d), minval=-1.0, maxval=1.0)
+    logp = jnp.full((M,), log_u)
+    q = q_all(a)
+    sd = jnp.full((d,), 1.0 / jnp.sqrt(3.0))  # the uniform actions' spread
+    for k in keys[1:]:
+        w = jax.nn.softmax(q - logp)
+        mu = jnp.sum(w[:, None] * a, axis=0)
+        # at most 4x narrower than the last proposal: weights that rest on a few actions say little about p's width
+        sd = jnp.maximum(1.5 * jnp.sqrt(jnp.sum(w[:, None] * (a - mu) ** 2, axis=0)), jnp.maximum(sd / 4, 0.005))
+        kc, kn, ku = jax.random.split(k, 3)
+        lo, hi = (-1.0 - mu) / sd, (1.0 - mu) / sd
+        normal = mu + sd * jax.random.truncated_normal(kn, lo, hi, (M, d))
+        uniform = jax.random.uniform(ku, (M, d), minval=-1.0, maxval=1.0)
+        a = jnp.clip(jnp.where(jax.random.uniform(kc, (M, 1)) < uniform_share, uniform, normal), -1.0, 1.0)
+        logp = jnp.logaddexp(jnp.log(uniform_share) + log_u, jnp.log1p(-uniform_share) + log_tn(a, mu, sd))
+        q = q_all(a)
+    return boltzmann_estimate(q, logp)
 
 
 class Fidelity:
@@ -279,7 +324,7 @@ class Fidelity:
         return out
 
     # --- the target itself ------------------------------------------------------------------------
-    def _boltzmann_fn(self, M: int, chunk: int):
+    def _boltzmann_fn(self, M: int, chunk: int, stages: int):
         agent, d, alpha = self.agent, self.act_dim, self.alpha
         qkey = jax.random.PRNGKey(0)  # the ensemble rule's subset (all critics at the defaults: their min)
 
@@ -289,8 +334,7 @@ class Fidelity:
             def q_over_alpha(a):  # (n, d) -> (n,)
                 return agent.q_reduce(nets.critic_head(tparams, h, a, agent.loop_critics), qkey) / alpha
 
-            u = jax.random.uniform(key, (M // chunk, chunk, d), minval=-1.0, maxval=1.0)
-            entropy, log_z, ess, mean_q = boltzmann_estimate(jax.lax.map(q_over_alpha, u).reshape(-1), d)
+            entropy, log_z, ess, mean_q = adaptive_boltzmann(q_over_alpha, key, d, M, stages=stages, chunk=chunk)
             return entropy, log_z, ess, q_over_alpha(a_pi[None])[0], mean_q
 
         def f(tparams, obs, a_pi, keys):
@@ -305,7 +349,7 @@ class Fidelity:
             f = jax.jit(self.agent.policy.log_prob)
             self.ref_logp = np.asarray(f(self.state.actor, self.obs, self.act), np.float64)
 
-    def target_table(self, M: int, chunk: int = 4096) -> dict:
+    def target_table(self, M: int, stages: int = 4, chunk: int = 4096) -> dict:
         """Measurement 3 of the module docstring; needs ``logprob_table`` (its reference log pi) or, for a
         Gaussian policy, ``exact_logp`` first."""
         chunk = min(chunk, M)
@@ -316,7 +360,7 @@ class Fidelity:
 
         def run(m, salt):
             keys = jax.random.split(jax.random.fold_in(k, salt), n)
-            f = self._boltzmann_fn(m, min(chunk, m))
+            f = self._boltzmann_fn(m, min(chunk, m), stages)
             return [np.asarray(x, np.float64) for x in f(tp, self.obs, self.act, keys)]
 
         h, log_z, ess, q_pi, mean_q = run(M, 1)
@@ -327,6 +371,7 @@ class Fidelity:
         se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x)))  # noqa: E731
         return {
             "samples": M,
+            "stages": stages,
             "alpha": self.alpha,
             "target_entropy_mean": float(h.mean()),
             "target_entropy_se": se(h),
@@ -395,7 +440,10 @@ def main() -> None:
     p.add_argument("--qne-draws", type=int, default=4, help="noise levels per state for QNE")
     p.add_argument("--qne-reps", type=int, default=16, help="independent draws per triple for QNE's bias")
     p.add_argument(
-        "--target-samples", type=int, default=131072, help="uniform actions per state for exp(Q/alpha) (0: skip)"
+        "--target-samples", type=int, default=32768, help="actions per state and stage for exp(Q/alpha) (0: skip)"
+    )
+    p.add_argument(
+        "--target-stages", type=int, default=4, help="adaptive importance-sampling stages (1: uniform actions only)"
     )
     p.add_argument("--batch", type=int, default=256, help="batch of the cost measurement")
     p.add_argument("--seed", type=int, default=0)
@@ -421,7 +469,7 @@ def main() -> None:
         _print_logprob(lp)
     q = None if a.target_only else fd.qne_table(a.ref_K, a.qne_draws, a.qne_reps)
     _print_qne(q)
-    tgt = fd.target_table(a.target_samples) if a.target_samples > 0 else None
+    tgt = fd.target_table(a.target_samples, a.target_stages) if a.target_samples > 0 else None
     if tgt is not None:
         _print_target(tgt)
     cost = None if a.no_cost or a.target_only else fd.cost_table(a.batch)
@@ -487,7 +535,8 @@ def _print_qne(q: dict | None) -> None:
 
 def _print_target(t: dict) -> None:
     print(
-        f"\nthe target exp(Q/alpha) at alpha {t['alpha']:.4g} from {t['samples']} uniform actions per state "
+        f"\nthe target exp(Q/alpha) at alpha {t['alpha']:.4g} from {t['samples']} actions per state and stage, "
+        f"{t['stages']} stages "
         f"(ESS median {t['ess_median']:.1f}, min {t['ess_min']:.1f}; independent draw: entropy rms "
         f"{t['target_entropy_independent_draw_rms']:.3f}, log Z rms {t['log_z_independent_draw_rms']:.3f}; "
         f"M/8 minus M: entropy {t['target_entropy_eighth_M_minus_M']:+.3f})"

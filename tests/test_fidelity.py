@@ -86,7 +86,7 @@ def test_boltzmann_estimate_matches_a_truncated_gaussian():
     true_log_z = float(np.sum(np.log(np.sqrt(2 * np.pi) * s * (stats.norm.cdf(hi) - stats.norm.cdf(lo)))))
     u = jax.random.uniform(jax.random.PRNGKey(0), (3, 2**16, d), minval=-1.0, maxval=1.0)  # three draws at once
     q = -jnp.sum((u - jnp.asarray(c)) ** 2, axis=-1) / (2 * s**2)
-    h, log_z, ess, mean_q = (np.asarray(x, np.float64) for x in fidelity.boltzmann_estimate(q, d))
+    h, log_z, ess, mean_q = (np.asarray(x, np.float64) for x in fidelity.boltzmann_estimate(q, -d * np.log(2.0)))
     assert h.shape == log_z.shape == ess.shape == (3,)
     np.testing.assert_allclose(h, true_h, atol=0.02)
     np.testing.assert_allclose(log_z, true_log_z, atol=0.02)
@@ -97,6 +97,34 @@ def test_boltzmann_estimate_matches_a_truncated_gaussian():
     z2 = stats.norm.cdf(np.sqrt(2) * hi) - stats.norm.cdf(np.sqrt(2) * lo)
     int_p2 = np.prod(z2 / (2 * np.sqrt(np.pi) * s * z**2))
     np.testing.assert_allclose(ess, 2**16 / (2**d * int_p2), rtol=0.05)
+
+
+def test_adaptive_boltzmann_finds_a_narrow_target_that_uniform_actions_miss():
+    # a narrow truncated Gaussian in 6 dimensions (HalfCheetah's): uniform actions alone leave an ESS near 1 and
+    # an entropy of about d log 2 - log M, whatever p is; the adapted proposal recovers the closed forms
+    import jax
+    import jax.numpy as jnp
+    from scipy import stats
+
+    fidelity = _import_fidelity()
+    d, s = 6, 0.05
+    c = np.array([0.3, -0.5, 0.9, 0.0, -0.97, 0.6])  # two coordinates within 2 standard deviations of an edge
+    lo, hi = (-1 - c) / s, (1 - c) / s
+    true_h = float(np.sum(stats.truncnorm(lo, hi, loc=c, scale=s).entropy()))
+    true_log_z = float(np.sum(np.log(np.sqrt(2 * np.pi) * s * (stats.norm.cdf(hi) - stats.norm.cdf(lo)))))
+
+    def q_fn(a):
+        return -jnp.sum((a - jnp.asarray(c)) ** 2, axis=-1) / (2 * s**2)
+
+    one = jax.jit(lambda k: fidelity.adaptive_boltzmann(q_fn, k, d, 2**15, stages=1))
+    h1, _, ess1, _ = (float(x) for x in one(jax.random.PRNGKey(0)))
+    assert ess1 < 3 and abs(h1 - (d * np.log(2) - np.log(2**15))) < 1 and abs(h1 - true_h) > 3
+    for seed in range(3):
+        f = jax.jit(lambda k: fidelity.adaptive_boltzmann(q_fn, k, d, 2**15, stages=4))
+        h, log_z, ess, mean_q = (float(x) for x in f(jax.random.PRNGKey(seed)))
+        assert ess > 2000, ess
+        assert abs(h - true_h) < 0.05 and abs(log_z - true_log_z) < 0.05, (h, true_h, log_z, true_log_z)
+        assert abs(mean_q - (true_log_z - true_h)) < 0.05
 
 
 def _import_fidelity():
