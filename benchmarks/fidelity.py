@@ -37,9 +37,10 @@ actions are the policy's own samples a ~ pi(.|s), as in the critic target. Four 
    weights (a small ESS means the estimate rests on a few actions and measures the sample, not p: at an ESS
    of 1 the entropy comes out near d log 2 - log M whatever p is).
    Against it the policy's own entropy H(pi) = -E log pi (the log pi reference of 1. at the policy's
-   actions) and the divergence KL(pi || p) = E_pi[log pi - Q/alpha] + log Z >= 0, the quantity MaxEntDP's
-   policy update drives down (0: the diffusion policy is the Boltzmann policy of its critic), and the Q gap
-   E_p[Q] - E_pi[Q]. Shown to have converged by an independent draw of M and a draw of M/8.
+   actions) and the divergence KL(pi || p) = E_pi[log pi - Q/alpha] + log Z >= 0 (SAC's policy loss is it up
+   to log Z; 0 where a policy is the Boltzmann policy of its critic, which MaxEntDP's QNE fits), and the Q gap
+   E_p[Q] - E_pi[Q] beside E_p[Q] - E_uniform[Q] (the gap of uniform actions). Shown to have converged by an
+   independent draw of M and a draw of M/8.
    With ``--target-only`` (only this table) the run may also be a SAC run: its log pi is exact and its Q
    the online critics' min, which its policy loss uses.
 4. **Cost**: the jitted time of each estimate at the update's batch (``--batch``, 256) and its share
@@ -122,7 +123,8 @@ def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share
     and draws M actions from the mixture ``uniform_share`` x uniform + the rest x that normal (the uniform part
     keeps every region of the box covered). The last stage's estimate is returned, with its ESS: where p is
     narrow (HalfCheetah's 6 dimensions), uniform actions alone leave an ESS near 1, and their entropy
-    estimate is then about d log 2 - log M whatever p is. ``q_fn``: (n, d) -> (n,)."""
+    estimate is then about d log 2 - log M whatever p is. ``q_fn``: (n, d) -> (n,). Returns
+    ``boltzmann_estimate``'s (H, log Z, ESS, E_p[q]) and the mean of q over the uniform actions."""
     log_u = -d * jnp.log(2.0)
 
     def q_all(a):  # (M, d) -> (M,), ``chunk`` actions at a time
@@ -139,6 +141,7 @@ def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share
     a = jax.random.uniform(keys[0], (M, d), minval=-1.0, maxval=1.0)
     logp = jnp.full((M,), log_u)
     q = q_all(a)
+    mean_q_uniform = q.mean()
     sd = jnp.full((d,), 1.0 / jnp.sqrt(3.0))  # the uniform actions' spread
     for k in keys[1:]:
         w = jax.nn.softmax(q - logp)
@@ -152,7 +155,7 @@ def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share
         a = jnp.clip(jnp.where(jax.random.uniform(kc, (M, 1)) < uniform_share, uniform, normal), -1.0, 1.0)
         logp = jnp.logaddexp(jnp.log(uniform_share) + log_u, jnp.log1p(-uniform_share) + log_tn(a, mu, sd))
         q = q_all(a)
-    return boltzmann_estimate(q, logp)
+    return (*boltzmann_estimate(q, logp), mean_q_uniform)
 
 
 class Fidelity:
@@ -334,8 +337,8 @@ class Fidelity:
             def q_over_alpha(a):  # (n, d) -> (n,)
                 return agent.q_reduce(nets.critic_head(tparams, h, a, agent.loop_critics), qkey) / alpha
 
-            entropy, log_z, ess, mean_q = adaptive_boltzmann(q_over_alpha, key, d, M, stages=stages, chunk=chunk)
-            return entropy, log_z, ess, q_over_alpha(a_pi[None])[0], mean_q
+            entropy, log_z, ess, mean_q, mean_q_u = adaptive_boltzmann(q_over_alpha, key, d, M, stages, chunk=chunk)
+            return entropy, log_z, ess, q_over_alpha(a_pi[None])[0], mean_q, mean_q_u
 
         def f(tparams, obs, a_pi, keys):
             with nets.matmul_precision("float32"):
@@ -363,9 +366,9 @@ class Fidelity:
             f = self._boltzmann_fn(m, min(chunk, m), stages)
             return [np.asarray(x, np.float64) for x in f(tp, self.obs, self.act, keys)]
 
-        h, log_z, ess, q_pi, mean_q = run(M, 1)
-        h_b, log_z_b, _, _, _ = run(M, 2)
-        h_small, _, _, _, _ = run(max(M // 8, 1), 3)
+        h, log_z, ess, q_pi, mean_q, mean_q_u = run(M, 1)
+        h_b, log_z_b, *_ = run(M, 2)
+        h_small, *_ = run(max(M // 8, 1), 3)
         logp = self.ref_logp
         kl = logp - q_pi + log_z  # per state, one policy action each: an unbiased draw of KL(pi || p)
         se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x)))  # noqa: E731
@@ -386,6 +389,8 @@ class Fidelity:
             "kl_se": se(kl),
             # how much lower the policy's actions score than the Boltzmann policy's average, in units of Q
             "q_gap_mean": float(self.alpha * np.mean(mean_q - q_pi)),
+            # ... and how much better than uniform actions exp(Q/alpha) scores: the scale the gap is read against
+            "q_gap_uniform_mean": float(self.alpha * np.mean(mean_q - mean_q_u)),
             "uniform_entropy": float(self.act_dim * np.log(2.0)),
         }
 
@@ -547,7 +552,7 @@ def _print_target(t: dict) -> None:
     )
     print(
         f"  KL(pi || exp(Q/alpha)/Z) {t['kl_mean']:.3f} +- {t['kl_se']:.3f} nats | "
-        f"E_p[Q] - Q(s, a~pi): {t['q_gap_mean']:.3f}",
+        f"E_p[Q] - Q(s, a~pi): {t['q_gap_mean']:.3f} (E_p[Q] - E_uniform[Q]: {t['q_gap_uniform_mean']:.3f})",
         flush=True,
     )
 

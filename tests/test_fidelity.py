@@ -117,14 +117,16 @@ def test_adaptive_boltzmann_finds_a_narrow_target_that_uniform_actions_miss():
         return -jnp.sum((a - jnp.asarray(c)) ** 2, axis=-1) / (2 * s**2)
 
     one = jax.jit(lambda k: fidelity.adaptive_boltzmann(q_fn, k, d, 2**15, stages=1))
-    h1, _, ess1, _ = (float(x) for x in one(jax.random.PRNGKey(0)))
+    h1, _, ess1, _, _ = (float(x) for x in one(jax.random.PRNGKey(0)))
     assert ess1 < 3 and abs(h1 - (d * np.log(2) - np.log(2**15))) < 1 and abs(h1 - true_h) > 3
     for seed in range(3):
         f = jax.jit(lambda k: fidelity.adaptive_boltzmann(q_fn, k, d, 2**15, stages=4))
-        h, log_z, ess, mean_q = (float(x) for x in f(jax.random.PRNGKey(seed)))
+        h, log_z, ess, mean_q, mean_q_u = (float(x) for x in f(jax.random.PRNGKey(seed)))
         assert ess > 2000, ess
         assert abs(h - true_h) < 0.05 and abs(log_z - true_log_z) < 0.05, (h, true_h, log_z, true_log_z)
         assert abs(mean_q - (true_log_z - true_h)) < 0.05
+        # E_u[q] over the box in closed form: -sum_i E_u[(a_i - c_i)^2] / (2 s^2), E_u[(a - c)^2] = 1/3 + c^2
+        assert abs(mean_q_u - (-np.sum(1 / 3 + c**2) / (2 * s**2))) < 0.02 * abs(mean_q_u)
 
 
 def _import_fidelity():
