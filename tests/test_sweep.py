@@ -161,6 +161,7 @@ def test_ray_sweep_stopped_midway_resumes(tmp_path):
     while not (van / "checkpoints" / "step_000000100").exists() and time.time() < deadline:
         time.sleep(0.2)
     p.send_signal(signal.SIGTERM)
+    assert (van / "checkpoints" / "step_000000100").exists(), "no trial reached its first checkpoint in 300 s"
     assert p.wait(timeout=300) == 130, open(tmp_path / "sweep1.err").read()
     status = json.loads((runs / "tiny" / "sweep.json").read_text())["trials"]
     assert status["InvertedPendulum-v5/vanilla/seed0"]["status"] == "interrupted"
