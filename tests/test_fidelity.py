@@ -43,7 +43,7 @@ def test_fidelity_runs_on_a_checkpoint(tmp_path):
         "--qne-reps",
         "2",
         "--target-samples",
-        "8192",
+        "4096",
         "--no-cost",
         "--json",
     ]
@@ -64,8 +64,8 @@ def test_fidelity_runs_on_a_checkpoint(tmp_path):
         assert 1.0 / r["K"] - 1e-6 <= r["w_max_mean"] <= 1.0 + 1e-6
         assert r["rel_err_median"] >= 0 and r["rel_bias"] >= 0
     t = out["target"]
-    assert t["samples"] == 8192 and t["alpha"] == out["alpha"]
-    assert 1.0 - 1e-6 <= t["ess_min"] <= t["ess_median"] <= 8192 + 1e-6
+    assert t["samples"] == 4096 and t["stages"] == 4 and t["alpha"] == out["alpha"]
+    assert 1.0 - 1e-6 <= t["ess_min"] <= t["ess_median"] <= 4096 + 1e-6
     # no distribution on the box is broader than the uniform one; the estimate keeps that bound (see
     # fidelity.boltzmann_estimate)
     assert t["target_entropy_mean"] <= t["uniform_entropy"] + 1e-5
@@ -119,8 +119,8 @@ def test_adaptive_boltzmann_finds_a_narrow_target_that_uniform_actions_miss():
     one = jax.jit(lambda k: fidelity.adaptive_boltzmann(q_fn, k, d, 2**15, stages=1))
     h1, _, ess1, _, _ = (float(x) for x in one(jax.random.PRNGKey(0)))
     assert ess1 < 3 and abs(h1 - (d * np.log(2) - np.log(2**15))) < 1 and abs(h1 - true_h) > 3
+    f = jax.jit(lambda k: fidelity.adaptive_boltzmann(q_fn, k, d, 2**15, stages=4))
     for seed in range(3):
-        f = jax.jit(lambda k: fidelity.adaptive_boltzmann(q_fn, k, d, 2**15, stages=4))
         h, log_z, ess, mean_q, mean_q_u = (float(x) for x in f(jax.random.PRNGKey(seed)))
         assert ess > 2000, ess
         assert abs(h - true_h) < 0.05 and abs(log_z - true_log_z) < 0.05, (h, true_h, log_z, true_log_z)
