@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import time
@@ -127,8 +128,8 @@ def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share
     ``boltzmann_estimate``'s (H, log Z, ESS, E_p[q]) and the mean of q over the uniform actions."""
     log_u = -d * jnp.log(2.0)
 
-    def q_all(a):  # (M, d) -> (M,), ``chunk`` actions at a time
-        c = min(chunk, M)
+    def q_all(a):  # (M, d) -> (M,), at most ``chunk`` actions at a time (a divisor of M)
+        c = math.gcd(chunk, M)
         return jax.lax.map(q_fn, a.reshape(M // c, c, d)).reshape(M)
 
     def log_tn(a, mu, sd):  # log density of the box-truncated diagonal normal
@@ -355,15 +356,12 @@ class Fidelity:
     def target_table(self, M: int, stages: int = 4, chunk: int = 4096) -> dict:
         """Measurement 3 of the module docstring; needs ``logprob_table`` (its reference log pi) or, for a
         Gaussian policy, ``exact_logp`` first."""
-        chunk = min(chunk, M)
-        if M % chunk:
-            raise SystemExit(f"--target-samples must be a multiple of {chunk}")
         k, n = jax.random.fold_in(self.key, 4), self.obs.shape[0]
         tp = self.policy_critic
 
         def run(m, salt):
             keys = jax.random.split(jax.random.fold_in(k, salt), n)
-            f = self._boltzmann_fn(m, min(chunk, m), stages)
+            f = self._boltzmann_fn(m, chunk, stages)
             return [np.asarray(x, np.float64) for x in f(tp, self.obs, self.act, keys)]
 
         h, log_z, ess, q_pi, mean_q, mean_q_u = run(M, 1)
@@ -473,7 +471,8 @@ def main() -> None:
         lp = fd.logprob_table(a.ref_N, a.ref_T, a.reps, grid=[] if a.target_only else LOGPROB_GRID)
         _print_logprob(lp)
     q = None if a.target_only else fd.qne_table(a.ref_K, a.qne_draws, a.qne_reps)
-    _print_qne(q)
+    if q is not None:
+        _print_qne(q)
     tgt = fd.target_table(a.target_samples, a.target_stages) if a.target_samples > 0 else None
     if tgt is not None:
         _print_target(tgt)
@@ -515,9 +514,7 @@ def _print_logprob(lp: dict) -> None:
         )
 
 
-def _print_qne(q: dict | None) -> None:
-    if q is None:
-        return
+def _print_qne(q: dict) -> None:
     print(
         f"\nQNE reference: K={q['ref_K']} at alpha {q['alpha']:.4g} over {q['triples']} (s, a, t): second draw "
         f"rel. err median {q['ref_vs_independent_median']:.4f} mean {q['ref_vs_independent_mean']:.4f} "

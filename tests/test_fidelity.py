@@ -82,8 +82,7 @@ def test_boltzmann_estimate_matches_a_truncated_gaussian():
     fidelity = _import_fidelity()
     c, s, d = np.array([0.3, -0.5]), 0.25, 2
     lo, hi = (-1 - c) / s, (1 - c) / s
-    true_h = float(np.sum(stats.truncnorm(lo, hi, loc=c, scale=s).entropy()))
-    true_log_z = float(np.sum(np.log(np.sqrt(2 * np.pi) * s * (stats.norm.cdf(hi) - stats.norm.cdf(lo)))))
+    true_h, true_log_z = truncated_gaussian(c, s)
     u = jax.random.uniform(jax.random.PRNGKey(0), (3, 2**16, d), minval=-1.0, maxval=1.0)  # three draws at once
     q = -jnp.sum((u - jnp.asarray(c)) ** 2, axis=-1) / (2 * s**2)
     h, log_z, ess, mean_q = (np.asarray(x, np.float64) for x in fidelity.boltzmann_estimate(q, -d * np.log(2.0)))
@@ -104,14 +103,11 @@ def test_adaptive_boltzmann_finds_a_narrow_target_that_uniform_actions_miss():
     # an entropy of about d log 2 - log M, whatever p is; the adapted proposal recovers the closed forms
     import jax
     import jax.numpy as jnp
-    from scipy import stats
 
     fidelity = _import_fidelity()
     d, s = 6, 0.05
     c = np.array([0.3, -0.5, 0.9, 0.0, -0.97, 0.6])  # two coordinates within 2 standard deviations of an edge
-    lo, hi = (-1 - c) / s, (1 - c) / s
-    true_h = float(np.sum(stats.truncnorm(lo, hi, loc=c, scale=s).entropy()))
-    true_log_z = float(np.sum(np.log(np.sqrt(2 * np.pi) * s * (stats.norm.cdf(hi) - stats.norm.cdf(lo)))))
+    true_h, true_log_z = truncated_gaussian(c, s)
 
     def q_fn(a):
         return -jnp.sum((a - jnp.asarray(c)) ** 2, axis=-1) / (2 * s**2)
@@ -127,6 +123,17 @@ def test_adaptive_boltzmann_finds_a_narrow_target_that_uniform_actions_miss():
         assert abs(mean_q - (true_log_z - true_h)) < 0.05
         # E_u[q] over the box in closed form: -sum_i E_u[(a_i - c_i)^2] / (2 s^2), E_u[(a - c)^2] = 1/3 + c^2
         assert abs(mean_q_u - (-np.sum(1 / 3 + c**2) / (2 * s**2))) < 0.02 * abs(mean_q_u)
+
+
+def truncated_gaussian(c, s):
+    """Entropy and log normaliser of exp(-||a - c||^2 / (2 s^2)) on [-1, 1]^d: a product of truncated normals
+    (scipy, float64)."""
+    from scipy import stats
+
+    lo, hi = (-1 - c) / s, (1 - c) / s
+    h = float(np.sum(stats.truncnorm(lo, hi, loc=c, scale=s).entropy()))
+    log_z = float(np.sum(np.log(np.sqrt(2 * np.pi) * s * (stats.norm.cdf(hi) - stats.norm.cdf(lo)))))
+    return h, log_z
 
 
 def _import_fidelity():
