@@ -106,3 +106,68 @@ def tb_events(run_dir):
             (n,) = struct.unpack("<Q", data[i : i + 8])
             yield event_pb2.Event.FromString(data[i + 12 : i + 12 + n])
             i += 12 + n + 4
+
+
+# ----------------------------------------------------------------------------------------------
+# Longest tests first, spread over the workers
+# ----------------------------------------------------------------------------------------------
+
+#: The suite's longest tests (node id without parameters) and their seconds in the clean-clone `.ci/run` of
+#: 2026-12-18 on a slow 2-core VM (`--durations`). Only their order matters; a test missing here runs in
+#: collection order after them.
+LONGEST_S = {
+    "tests/test_learning.py::test_fast_preset_learns_pendulum": 475,
+    "tests/test_sweep.py::test_ray_sweep_stopped_midway_resumes": 325,
+    "tests/test_sweep.py::test_local_sweep_killed_midway_resumes_retries_and_skips": 174,
+    "tests/test_fidelity.py::test_fidelity_runs_on_a_checkpoint": 126,
+    "tests/test_learning.py::test_sac_baseline_learns_pendulum": 118,
+    "tests/test_multiseed.py::test_seeds_match_separate_runs_and_resume": 104,
+    "tests/test_agent.py::test_seeds_mapped_one_after_the_other_equal_the_vmapped_seeds": 98,
+    "tests/test_reliability.py::test_killed_or_stopped_run_resumes_to_the_uninterrupted_result": 60,
+    "tests/test_sweep.py::test_vectorized_seeds_sweep_and_group_resume": 69,
+    "tests/test_train.py::test_each_extension_logs_checkpoints_and_resumes": 60,
+    "tests/test_cli.py::test_train_resume_extend_and_eval": 57,
+}
+
+
+def spread_longest_first(ids: list[str], cost: dict[str, float], workers: int) -> list[int]:
+    """A permutation of ``range(len(ids))`` for pytest-xdist's ``worksteal`` scheduler with ``workers`` workers.
+
+    ``worksteal`` hands worker k the k-th of ``workers`` contiguous blocks of the collection (block sizes as
+    ``len // workers`` of what is left) and later moves tests from the end of the longest queue to an idle
+    worker. So the tests named in ``cost`` (looked up without their ``[parameters]``) are dealt to the blocks
+    longest first, each to the block with the least cost so far (the LPT rule), and start their blocks; the
+    other tests fill the blocks in collection order (each module's tests stay together, so module fixtures
+    are built once). The last tests to run are then short ones, which stealing balances, instead of a long
+    test that one worker runs while the other waits.
+    """
+    base = [i.split("[", 1)[0] for i in ids]
+    longest = sorted((j for j, b in enumerate(base) if b in cost), key=lambda j: -cost[base[j]])
+    rest = [j for j, b in enumerate(base) if b not in cost]
+    sizes, left = [], len(ids)
+    for k in range(workers):
+        sizes.append(left // (workers - k))
+        left -= sizes[-1]
+    blocks, load = [[] for _ in range(workers)], [0.0] * workers
+    for j in longest:
+        open_ = [k for k in range(workers) if len(blocks[k]) < sizes[k]]
+        k = min(open_, key=lambda k: load[k])
+        blocks[k].append(j)
+        load[k] += cost[base[j]]
+    order = []
+    for k in range(workers):
+        take = sizes[k] - len(blocks[k])
+        order += blocks[k] + rest[:take]
+        rest = rest[take:]
+    return order
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest tests first, spread over the xdist workers (:func:`spread_longest_first`, made for the
+    ``--dist=worksteal`` of pyproject.toml; a worker cannot see the ``--dist`` it was started with); a
+    one-process run keeps collection order. Every worker collects and reorders alike, as xdist requires."""
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is None:
+        return
+    order = spread_longest_first([i.nodeid for i in items], LONGEST_S, int(workerinput["workercount"]))
+    items[:] = [items[j] for j in order]
