@@ -3,6 +3,8 @@ import shutil
 import sys
 import tempfile
 
+import pytest
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "envs"))
 os.environ["PYTHONPATH"] = os.pathsep.join([os.path.join(HERE, "envs"), os.environ.get("PYTHONPATH", "")])
@@ -162,6 +164,7 @@ def spread_longest_first(ids: list[str], cost: dict[str, float], workers: int) -
     return order
 
 
+@pytest.hookimpl(trylast=True)  # after -m and -k have deselected: the blocks are of the tests that run
 def pytest_collection_modifyitems(config, items):
     """Longest tests first, spread over the xdist workers (:func:`spread_longest_first`, made for the
     ``--dist=worksteal`` of pyproject.toml; a worker cannot see the ``--dist`` it was started with); a
