@@ -157,11 +157,12 @@ def test_ray_sweep_stopped_midway_resumes(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=err,
     )
-    deadline = time.time() + 300
+    # (a wait bound only: on a loaded 2-core machine Ray's start and two trial compilations can take minutes)
+    deadline = time.time() + 600
     while not (van / "checkpoints" / "step_000000100").exists() and time.time() < deadline:
         time.sleep(0.2)
     p.send_signal(signal.SIGTERM)
-    assert (van / "checkpoints" / "step_000000100").exists(), "no trial reached its first checkpoint in 300 s"
+    assert (van / "checkpoints" / "step_000000100").exists(), "no trial reached its first checkpoint in 600 s"
     assert p.wait(timeout=300) == 130, open(tmp_path / "sweep1.err").read()
     status = json.loads((runs / "tiny" / "sweep.json").read_text())["trials"]
     assert status["InvertedPendulum-v5/vanilla/seed0"]["status"] == "interrupted"
