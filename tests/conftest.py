@@ -115,8 +115,8 @@ def tb_events(run_dir):
 # ----------------------------------------------------------------------------------------------
 
 #: The suite's longest tests (node id without parameters) and their seconds in the clean-clone `.ci/run` of
-#: 2026-12-18 on a slow 2-core VM (`--durations`). Only their order matters; a test missing here runs in
-#: collection order after them.
+#: 2026-12-18 on a slow 2-core VM (`--durations`; a parametrised test: about its average case). Only their order
+#: matters; a test missing here runs in collection order after them.
 LONGEST_S = {
     "tests/test_learning.py::test_fast_preset_learns_pendulum": 475,
     "tests/test_sweep.py::test_ray_sweep_stopped_midway_resumes": 325,
@@ -125,8 +125,8 @@ LONGEST_S = {
     "tests/test_learning.py::test_sac_baseline_learns_pendulum": 118,
     "tests/test_multiseed.py::test_seeds_match_separate_runs_and_resume": 104,
     "tests/test_agent.py::test_seeds_mapped_one_after_the_other_equal_the_vmapped_seeds": 98,
-    "tests/test_reliability.py::test_killed_or_stopped_run_resumes_to_the_uninterrupted_result": 60,
     "tests/test_sweep.py::test_vectorized_seeds_sweep_and_group_resume": 69,
+    "tests/test_reliability.py::test_killed_or_stopped_run_resumes_to_the_uninterrupted_result": 60,
     "tests/test_train.py::test_each_extension_logs_checkpoints_and_resumes": 60,
     "tests/test_cli.py::test_train_resume_extend_and_eval": 57,
 }
