@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -128,9 +127,12 @@ def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share
     ``boltzmann_estimate``'s (H, log Z, ESS, E_p[q]) and the mean of q over the uniform actions."""
     log_u = -d * jnp.log(2.0)
 
-    def q_all(a):  # (M, d) -> (M,), at most ``chunk`` actions at a time (a divisor of M)
-        c = math.gcd(chunk, M)
-        return jax.lax.map(q_fn, a.reshape(M // c, c, d)).reshape(M)
+    c = min(chunk, M)
+    n_chunks = -(-M // c)
+
+    def q_all(a):  # (M, d) -> (M,), ``c`` actions at a time; M is padded up to a multiple of c, the pad dropped
+        padded = jnp.concatenate([a, jnp.zeros((n_chunks * c - M, d), a.dtype)])
+        return jax.lax.map(q_fn, padded.reshape(n_chunks, c, d)).reshape(-1)[:M]
 
     def log_tn(a, mu, sd):  # log density of the box-truncated diagonal normal
         lo, hi = (-1.0 - mu) / sd, (1.0 - mu) / sd

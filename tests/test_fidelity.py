@@ -125,6 +125,25 @@ def test_adaptive_boltzmann_finds_a_narrow_target_that_uniform_actions_miss():
         assert abs(mean_q_u - (-np.sum(1 / 3 + c**2) / (2 * s**2))) < 0.02 * abs(mean_q_u)
 
 
+def test_adaptive_boltzmann_chunks_any_sample_count():
+    # q is evaluated ``chunk`` actions at a time; a sample count that is no multiple of the chunk (here an odd
+    # one) is padded up to one, and the pad dropped: the result is that of evaluating all M actions at once
+    import jax
+    import jax.numpy as jnp
+
+    fidelity = _import_fidelity()
+    c = jnp.asarray([0.2, -0.4, 0.7])
+
+    def q_fn(a):
+        return -jnp.sum((a - c) ** 2, axis=-1) / (2 * 0.3**2)
+
+    key, d, m = jax.random.PRNGKey(3), 3, 1001
+    whole = fidelity.adaptive_boltzmann(q_fn, key, d, m, stages=2, chunk=4096)  # one chunk of M
+    chunked = fidelity.adaptive_boltzmann(q_fn, key, d, m, stages=2, chunk=64)  # 16 chunks, 23 padded actions
+    np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), rtol=1e-5, atol=1e-5)
+    assert np.all(np.isfinite(np.asarray(whole)))
+
+
 def truncated_gaussian(c, s):
     """Entropy and log normaliser of exp(-||a - c||^2 / (2 s^2)) on [-1, 1]^d: a product of truncated normals
     (scipy, float64)."""
