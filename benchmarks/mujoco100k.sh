@@ -10,6 +10,9 @@
 # directories are gone, skip what the committed record already holds, and report both together:
 #   bash benchmarks/mujoco100k.sh RUNS_DIR --skip-recorded benchmarks/data/mujoco-100k.csv
 #   maxentdp report RUNS_DIR/mujoco-100k --evaluations benchmarks/data/mujoco-100k.csv --out report-100k/ ...
+# After each finished trial, record it in the repository (its small files, the CSV and the figure), so that a
+# lost machine loses only the unfinished trial:
+#   bash benchmarks/mujoco100k_record.sh RUNS_DIR
 set -uo pipefail
 RUNS="${1:-runs}"
 shift || true
