@@ -43,7 +43,7 @@ def test_seed_table1_is_the_seed_grid():
 
 
 def test_sac_baseline_and_every_shipped_file_loads():
-    assert set(experiments.shipped()) == {"seed-table1", "quick", "sac-baseline", "mujoco-100k"}
+    assert set(experiments.shipped()) == {"seed-table1", "quick", "sac-baseline", "mujoco-100k", "mujoco-100k-causes"}
     exp = experiments.load("sac-baseline")
     assert len(exp.trials) == 6 * 3 * 5
     sac = [t for t in exp.trials if t.variant == "sac-vanilla"]
@@ -51,6 +51,19 @@ def test_sac_baseline_and_every_shipped_file_loads():
     assert all(t.config.algo == "maxentdp" for t in exp.trials if t.variant != "sac-vanilla")
     for name in experiments.shipped():
         assert experiments.load(name).description
+
+
+def test_mujoco_100k_causes_differ_from_the_lite_trials_in_one_option_each():
+    # a cause run measures one shortcut's price: the same trial as mujoco-100k's lite seed 0 but for that option
+    causes = experiments.load("mujoco-100k-causes").trials
+    assert {(t.env, t.variant, t.seed) for t in causes} == {
+        ("HalfCheetah-v5", "qne-128", 0),
+        ("Walker2d-v5", "qne-128", 0),
+    }
+    lite = {t.env: t.config for t in experiments.load("mujoco-100k", seeds=[0], only=["*/vanilla"]).trials}
+    for t in causes:
+        assert lite[t.env].qne_candidates == 32 and t.config.qne_candidates == 128
+        assert t.config == dataclasses.replace(lite[t.env], qne_candidates=128)
 
 
 def test_overrides_and_only():
