@@ -23,21 +23,23 @@ if [ ! -d "$RUNS/mujoco-100k" ]; then
   exit 2
 fi
 python - "$RUNS" "$ARCHIVE" <<'PYEOF'
-import csv, json, shutil, sys
+import json, shutil, sys
 from pathlib import Path
+
+from maxentdp import rundir
+from maxentdp.logger import EVAL_COLUMNS
 
 runs, archive = Path(sys.argv[1]), Path(sys.argv[2])
 for trial_file in sorted(runs.glob("mujoco-100k*/*/*/seed*/trial.json")):
     src, trial = trial_file.parent, json.loads(trial_file.read_text())
-    with open(src / "metrics.csv", newline="") as f:
-        evals = [(int(r["step"]), float(r["eval/return_mean"])) for r in csv.DictReader(f) if r.get("eval/return_mean")]
-    if not evals or evals[-1][0] < trial["steps"]:
+    steps, returns = rundir.read_metrics(src).get(EVAL_COLUMNS[0], ([], []))
+    if not len(steps) or int(steps[-1]) < trial["steps"]:
         continue  # unfinished: its checkpoints are on this machine only
     dst = archive / src.parent.parent.name / trial["variant"] / f"seed{trial['seed']}"
     dst.mkdir(parents=True, exist_ok=True)
     for name in ("config.json", "trial.json", "metrics.csv", "wall.csv"):
         shutil.copy2(src / name, dst / name)
-    print(f"archived {src.relative_to(runs)} (final evaluation {evals[-1][1]:.1f}) in {dst}")
+    print(f"archived {src.relative_to(runs)} (final evaluation {float(returns[-1]):.1f}) in {dst}")
 PYEOF
 maxentdp report "$ARCHIVE" --evaluations "$RECORD" --out "$OUT" \
   --threshold Hopper-v5=1000 --threshold HalfCheetah-v5=3000
