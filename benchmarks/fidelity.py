@@ -5,7 +5,7 @@
 ``RUN`` is a run directory of a real training run (Hopper-v5 or HalfCheetah-v5, say): its newest
 checkpoint gives the trained noise network and target critics, and its replay buffer the states.
 States are drawn from the newest ``--recent`` transitions (where the policy now goes), and the
-actions are the policy's own samples a ~ pi(.|s), as in the critic target. Four measurements:
+actions are the policy's own samples a ~ pi(.|s), as in the critic target. Five measurements:
 
 1. **log pi (seed Eq. 7)** for each (rule, N, T) of a grid that includes the paper's (paper rule,
    N = 50, T = 20), against a reference: the midpoint rule at ``--ref-T`` grid steps and
@@ -43,7 +43,17 @@ actions are the policy's own samples a ~ pi(.|s), as in the critic target. Four 
    independent draw of M and a draw of M/8.
    With ``--target-only`` (only this table) the run may also be a SAC run: its log pi is exact and its Q
    the online critics' min, which its policy loss uses.
-4. **Cost**: the jitted time of each estimate at the update's batch (``--batch``, 256) and its share
+4. **The sampler's own entropy** (``--sampler-samples`` M; 0 skips it), a check of log pi that does not use it:
+   for each of the first ``--sampler-states`` states, M actions from the policy's sampler (at the run's
+   ``diffusion_steps`` and, for a diffusion policy, at 10x as many), their entropy by two estimators that see only
+   the actions (``sample_entropy``: the sum of the d marginal histogram entropies, an upper bound of the joint
+   entropy, and the Kozachenko-Leonenko nearest-neighbour estimate), beside -E[log pi] at ``--sampler-logp`` of
+   those actions per state (the log pi reference of 1.; a Gaussian policy's exact log pi). The latter is the
+   cross-entropy of the sampler's distribution and the density log pi describes: it equals the entropy only
+   where the two are the same distribution and exceeds it otherwise (by their KL divergence), so a gap is what the
+   entropy backup and the temperature's loss mistake for entropy. On a Gaussian (SAC) run the gap is 0 up to the
+   estimators' own error, which that run measures.
+5. **Cost**: the jitted time of each estimate at the update's batch (``--batch``, 256) and its share
    of the paper preset's whole update, timed in the same process.
 """
 
@@ -159,6 +169,31 @@ def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share
         logp = jnp.logaddexp(jnp.log(uniform_share) + log_u, jnp.log1p(-uniform_share) + log_tn(a, mu, sd))
         q = q_all(a)
     return (*boltzmann_estimate(q, logp), mean_q_uniform)
+
+
+def sample_entropy(a: np.ndarray, bins: int = 40) -> tuple[float, float]:
+    """Two estimates of the differential entropy (nats) of the distribution of samples ``a`` (M, d) on the box
+    [-1, 1]^d that use nothing but the samples: (1) the sum over dimensions of each marginal's histogram entropy
+    (``bins`` equal bins; an upper bound of the joint entropy up to the histograms' sampling error, because entropy
+    is subadditive and averaging a density over bins only raises it), equal to the joint entropy where the
+    dimensions are independent; (2) the Kozachenko-Leonenko 1-nearest-neighbour estimate (Kozachenko & Leonenko
+    1987), H = d E[log r] + log V_d + psi(M) - psi(1) with r the distance to the nearest other sample and V_d the
+    unit ball's volume (consistent, but biased low near the box's faces and for small M)."""
+    from scipy.spatial import cKDTree
+    from scipy.special import digamma, gammaln
+
+    a = np.asarray(a, np.float64)
+    m, d = a.shape
+    width = 2.0 / bins
+    marginal = 0.0
+    for k in range(d):
+        counts, _ = np.histogram(a[:, k], bins=bins, range=(-1.0, 1.0))
+        pk = counts[counts > 0] / m
+        marginal += float(-np.sum(pk * np.log(pk / width)))
+    r = np.maximum(cKDTree(a).query(a, k=2)[0][:, 1], 1e-12)
+    log_ball = 0.5 * d * np.log(np.pi) - gammaln(0.5 * d + 1.0)
+    knn = float(d * np.mean(np.log(r)) + log_ball + digamma(m) - digamma(1))
+    return marginal, knn
 
 
 class Fidelity:
@@ -394,6 +429,73 @@ class Fidelity:
             "uniform_entropy": float(self.act_dim * np.log(2.0)),
         }
 
+    # --- the sampler's own entropy ---------------------------------------------------------------
+    def _draw_fn(self, T, ref_N: int, ref_T: int, n_logp: int):
+        """Jitted (actor, obs (M, S), key) -> (actions (M, d), log pi of the first ``n_logp``): a diffusion
+        policy's sampler at T steps with the log pi reference of measurement 1, a Gaussian policy's sample with
+        its exact log pi (from the pre-tanh draw, so no clipping near the box's faces)."""
+        if self.cfg.algo != "maxentdp":
+
+            def gauss(actor, obs, key):
+                a, lp = self.agent.policy.rsample(actor, obs, key)
+                return a, lp[:n_logp]
+
+            return jax.jit(gauss)
+        d = self.act_dim
+
+        def f(actor, obs, key):
+            ks, kl = jax.random.split(key)
+            h_obs = nets.noise_obs_features(actor, obs, d)
+            h_t = nets.noise_time_features(actor, dfn.sampler_logsnr(T), d)
+            with nets.matmul_precision("float32"):
+                a = dfn.ddpm_sample(lambda x, i: nets.noise_head(actor, h_obs + h_t[i], x), ks, (*obs.shape[:-1], d), T)
+            return a, self._logp_fn(ref_N, ref_T, "midpoint")(actor, obs[:n_logp], a[:n_logp], kl)
+
+        return jax.jit(f)
+
+    def sampler_table(self, M: int, n_states: int, n_logp: int, ref_N: int, ref_T: int, bins: int = 40) -> dict:
+        """Measurement 4 of the module docstring."""
+        k = jax.random.fold_in(self.key, 5)
+        n_states, n_logp = min(n_states, self.obs.shape[0]), min(n_logp, M)
+        diffusion = self.cfg.algo == "maxentdp"
+        steps = [self.cfg.diffusion_steps, 10 * self.cfg.diffusion_steps] if diffusion else [None]
+        rows = []
+        for T in steps:
+            draw = self._draw_fn(T, ref_N, ref_T, n_logp)
+            marg, knn, xent = [], [], []
+            for i in range(n_states):
+                obs = jnp.broadcast_to(self.obs[i], (M, self.obs_dim))
+                a, lp = draw(self.state.actor, obs, jax.random.fold_in(k, i))
+                h_m, h_k = sample_entropy(np.asarray(a), bins)
+                marg.append(h_m)
+                knn.append(h_k)
+                xent.append(-float(np.mean(np.asarray(lp, np.float64))))
+            marg, knn, xent = (np.asarray(x) for x in (marg, knn, xent))
+            se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")  # noqa: E731
+            rows.append(
+                {
+                    "sampler_steps": T,
+                    "marginal_sum_mean": float(marg.mean()),
+                    "marginal_sum_se": se(marg),
+                    "knn_mean": float(knn.mean()),
+                    "knn_se": se(knn),
+                    "cross_entropy_mean": float(xent.mean()),
+                    "cross_entropy_se": se(xent),
+                    # at least this much of -E[log pi] is not the sampler's entropy (the marginal sum bounds it)
+                    "gap_mean": float(np.mean(xent - marg)),
+                    "gap_se": se(xent - marg),
+                }
+            )
+        return {
+            "samples": M,
+            "states": n_states,
+            "logp_actions": n_logp,
+            "logp": f"midpoint N={ref_N} T={ref_T}" if diffusion else "exact",
+            "bins": bins,
+            "uniform_entropy": float(self.act_dim * np.log(2.0)),
+            "rows": rows,
+        }
+
     # --- cost ----------------------------------------------------------------------------------
     def cost_table(self, batch: int) -> dict:
         rng = np.random.default_rng(0)
@@ -450,6 +552,11 @@ def main() -> None:
     p.add_argument(
         "--target-stages", type=int, default=4, help="adaptive importance-sampling stages (1: uniform actions only)"
     )
+    p.add_argument(
+        "--sampler-samples", type=int, default=4000, help="sampler actions per state for its entropy (0: skip)"
+    )
+    p.add_argument("--sampler-states", type=int, default=16, help="states of the sampler's entropy")
+    p.add_argument("--sampler-logp", type=int, default=8, help="of those actions, how many per state get log pi")
     p.add_argument("--batch", type=int, default=256, help="batch of the cost measurement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-cost", action="store_true", help="skip the cost table (it compiles the paper's update)")
@@ -478,6 +585,10 @@ def main() -> None:
     tgt = fd.target_table(a.target_samples, a.target_stages) if a.target_samples > 0 else None
     if tgt is not None:
         _print_target(tgt)
+    smp = None
+    if a.sampler_samples > 0:
+        smp = fd.sampler_table(a.sampler_samples, a.sampler_states, a.sampler_logp, a.ref_N, a.ref_T)
+        _print_sampler(smp)
     cost = None if a.no_cost or a.target_only else fd.cost_table(a.batch)
     if cost is not None:
         _print_cost(cost)
@@ -493,6 +604,7 @@ def main() -> None:
                     "logprob": lp,
                     "qne": q,
                     "target": tgt,
+                    "sampler": smp,
                     "cost": cost,
                 }
             )
@@ -554,6 +666,22 @@ def _print_target(t: dict) -> None:
         f"E_p[Q] - Q(s, a~pi): {t['q_gap_mean']:.3f} (E_p[Q] - E_uniform[Q]: {t['q_gap_uniform_mean']:.3f})",
         flush=True,
     )
+
+
+def _print_sampler(t: dict) -> None:
+    print(
+        f"\nthe sampler's entropy from {t['samples']} actions per state over {t['states']} states "
+        f"(uniform {t['uniform_entropy']:.3f}); -E[log pi] ({t['logp']}) at {t['logp_actions']} of them per state"
+    )
+    print(f"{'steps':>5s} {'marginal sum':>14s} {'1-NN':>14s} {'-E[log pi]':>14s} {'gap >=':>14s}")
+    for r in t["rows"]:
+        steps = "-" if r["sampler_steps"] is None else str(r["sampler_steps"])
+        print(
+            f"{steps:>5s} {r['marginal_sum_mean']:7.3f} +-{r['marginal_sum_se']:5.3f} "
+            f"{r['knn_mean']:7.3f} +-{r['knn_se']:5.3f} {r['cross_entropy_mean']:7.3f} +-{r['cross_entropy_se']:5.3f} "
+            f"{r['gap_mean']:7.3f} +-{r['gap_se']:5.3f}",
+            flush=True,
+        )
 
 
 def _print_cost(cost: dict) -> None:

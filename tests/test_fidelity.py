@@ -44,6 +44,12 @@ def test_fidelity_runs_on_a_checkpoint(tmp_path):
         "2",
         "--target-samples",
         "4096",
+        "--sampler-samples",
+        "512",
+        "--sampler-states",
+        "2",
+        "--sampler-logp",
+        "4",
         "--no-cost",
         "--json",
     ]
@@ -70,6 +76,16 @@ def test_fidelity_runs_on_a_checkpoint(tmp_path):
     # fidelity.boltzmann_estimate)
     assert t["target_entropy_mean"] <= t["uniform_entropy"] + 1e-5
     assert all(np.isfinite(t[k]) for k in ("kl_mean", "kl_se", "policy_entropy_mean", "q_gap_mean"))
+    smp = out["sampler"]
+    assert smp["samples"] == 512 and smp["states"] == 2 and smp["logp_actions"] == 4
+    steps = json.loads((run / "config.json").read_text())["config"]["diffusion_steps"]
+    assert [r["sampler_steps"] for r in smp["rows"]] == [steps, 10 * steps]  # the run's sampler, and 10x
+    for r in smp["rows"]:
+        # the marginal histogram sum bounds a 1-d policy's entropy from above by no more than log(bins): it is
+        # at most the uniform policy's (every bin equally full)
+        assert r["marginal_sum_mean"] <= smp["uniform_entropy"] + 1e-9
+        assert np.isclose(r["gap_mean"], r["cross_entropy_mean"] - r["marginal_sum_mean"])
+        assert all(np.isfinite(r[k]) for k in ("knn_mean", "cross_entropy_mean", "gap_se"))
 
 
 def test_boltzmann_estimate_matches_a_truncated_gaussian():
@@ -142,6 +158,27 @@ def test_adaptive_boltzmann_chunks_any_sample_count():
     chunked = fidelity.adaptive_boltzmann(q_fn, key, d, m, stages=2, chunk=64)  # 16 chunks, 23 padded actions
     np.testing.assert_allclose(np.asarray(chunked), np.asarray(whole), rtol=1e-5, atol=1e-5)
     assert np.all(np.isfinite(np.asarray(whole)))
+
+
+def test_sample_entropy_matches_closed_forms():
+    # Uniform on [-1, 1]^3: entropy 3 log 2, dimensions independent, so both estimates find it. A correlated
+    # Gaussian well inside the box (sd 0.15, correlation 0.9): its entropy is the marginals' sum plus
+    # 0.5 log(1 - rho^2) = -0.83 nats; the nearest-neighbour estimate finds the joint entropy, the marginal sum
+    # the (larger) sum of the marginals', which bounds it from above.
+    fidelity = _import_fidelity()
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-1, 1, (4000, 3))
+    marg, knn = fidelity.sample_entropy(u)
+    assert abs(marg - 3 * np.log(2)) < 0.02 and abs(knn - 3 * np.log(2)) < 0.1, (marg, knn)
+    sd, rho = 0.15, 0.9
+    cov = sd**2 * np.array([[1.0, rho], [rho, 1.0]])
+    g = rng.multivariate_normal([0.1, -0.2], cov, size=4000)
+    h_marg = 2 * 0.5 * np.log(2 * np.pi * np.e * sd**2)
+    h_joint = h_marg + 0.5 * np.log(1 - rho**2)
+    marg, knn = fidelity.sample_entropy(g)
+    assert abs(marg - h_marg) < 0.05, (marg, h_marg)
+    assert abs(knn - h_joint) < 0.1, (knn, h_joint)
+    assert marg > knn + 0.6
 
 
 def truncated_gaussian(c, s):
