@@ -27,4 +27,5 @@ stage() {
 }
 stage --seeds 0,1 --only '*/vanilla' --only '*/sac'   # required: lite and SAC, seeds 0 and 1
 stage --seeds 0 --only '*/auto-alpha'                 # then auto-alpha, seed 0
-stage                                                 # then seed 2 of everything, and the rest
+stage --seeds 2 --only '*/vanilla' --only '*/sac'     # then seed 2 of lite and SAC
+stage                                                 # then the rest (auto-alpha seeds 1 and 2)
