@@ -1,0 +1,148 @@
+"""How narrow QNE with K candidates can make a trained diffusion policy, against fixed critics (issue 12).
+
+    python benchmarks/qne_floor.py --run-dir RUN [--alpha A] [--K 32,128] [--updates 1000] [--json]
+
+A cause measurement that costs minutes where a training run with another K costs hours. From the newest
+checkpoint of ``RUN`` (a `maxentdp` run), the actor alone goes on training for ``--updates`` steps of the run's own
+actor update (seed Eq. 3-4, QNE with the checkpoint's *target* critics, held fixed; replay (s, a) pairs drawn
+uniformly from the checkpoint's replay buffer, batch = the run's; Adam continued from the checkpoint's moments and
+learning-rate schedule) once for each K of ``--K``, at the temperature ``--alpha`` (default: the checkpoint's α).
+Every ``--every`` updates it measures the entropy of the policy's sampled actions at ``--states`` fixed states
+(``--samples`` actions each, the run's sampler) by the marginal histogram sum of
+``fidelity.sample_entropy`` — an upper bound of the entropy that does not use log π (benchmarks/fidelity.py,
+measurement 4) — and the mean largest QNE weight of the last updates.
+
+What it says: if the sampled entropy stops falling at a level that depends on K, the number of candidates sets
+how concentrated QNE can make the policy for these critics (at α -> 0, ε* is the noise of the best of K candidates
+drawn around a_t, and a finite K cannot point more sharply than its best draw). What it does not say: how a run
+with that K would learn, since here the critics and the replay do not move with the policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from maxentdp import checkpoint as ckpt
+from maxentdp import envs
+from maxentdp.learner import Learner
+from maxentdp.trainer import read_run_config
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fidelity import sample_entropy  # noqa: E402
+
+
+def sampled_entropy(policy, actor, obs, samples: int, seed: int) -> tuple[float, float]:
+    """Mean and standard error over states of the marginal-sum entropy bound of ``samples`` policy actions."""
+    sample = jax.jit(policy.sample)
+    h = []
+    for i in range(obs.shape[0]):
+        a = sample(actor, jnp.broadcast_to(obs[i], (samples, obs.shape[1])), jax.random.PRNGKey(seed + i))
+        h.append(sample_entropy(np.asarray(a))[0])
+    h = np.asarray(h)
+    return float(h.mean()), float(h.std(ddof=1) / np.sqrt(len(h))) if len(h) > 1 else float("nan")
+
+
+def make_step(pol, tx, st, O, A, alpha: float, batch: int):
+    """One jitted actor update (the run's QNE loss and Adam) on a uniform replay batch; the critics stay fixed."""
+    n = O.shape[0]
+
+    @jax.jit
+    def step(actor, opt, key):
+        kb, kn, kc, ks = jax.random.split(key, 4)
+        b = jax.random.randint(kb, (batch,), 0, n)
+        loss_fn, m = pol.actor_loss(st.critic, st.critic_target, O[b], A[b], alpha, (kn, kc, ks))
+        _, g = jax.value_and_grad(loss_fn)(actor)
+        upd, opt = tx.update(g, opt, actor)
+        return optax.apply_updates(actor, upd), opt, m["train/qne_weight_max"]
+
+    return step
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run-dir", required=True, type=Path, help="a trained maxentdp run (its newest checkpoint)")
+    p.add_argument("--alpha", type=float, default=None, help="temperature of QNE's weights (default: the checkpoint's)")
+    p.add_argument("--K", default="32,128", help="comma-separated candidate counts")
+    p.add_argument("--updates", type=int, default=1000)
+    p.add_argument("--every", type=int, default=500, help="measure every this many updates")
+    p.add_argument("--states", type=int, default=12)
+    p.add_argument("--samples", type=int, default=3000, help="sampled actions per state")
+    p.add_argument("--recent", type=int, default=5000, help="the states come from this many newest transitions")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args()
+    ks = [int(k) for k in a.K.split(",")]
+
+    cfg = read_run_config(a.run_dir).resolved()
+    if cfg.algo != "maxentdp":
+        raise SystemExit(f"{a.run_dir} is a {cfg.algo} run: QNE trains diffusion policies; give a maxentdp run.")
+    env = envs.make_env(cfg.env)
+    obs_dim, act_dim = envs.env_dims(env)
+    env.close()
+    base = Learner(cfg, obs_dim, act_dim)
+    meta, st, host = ckpt.load_latest(
+        a.run_dir / "checkpoints", base.init(jax.random.PRNGKey(cfg.seed)), with_host=True
+    )
+    alpha = float(jnp.exp(st.log_alpha)) if a.alpha is None else a.alpha
+    O, A = jnp.asarray(host["replay/obs"]), jnp.asarray(host["replay/action"])
+    n = O.shape[0]
+    rng = np.random.default_rng(a.seed)
+    test_obs = O[rng.choice(np.arange(max(0, n - a.recent), n), size=min(a.states, n), replace=False)]
+    h0, se0 = sampled_entropy(base.policy, st.actor, test_obs, a.samples, 1000 * a.seed)
+    print(
+        f"run {a.run_dir} | {cfg.env} | checkpoint step {meta['step']} | alpha {alpha:.4g} | batch {cfg.batch_size} | "
+        f"{test_obs.shape[0]} states x {a.samples} actions | sampled entropy at the checkpoint {h0:.3f} +- {se0:.3f} "
+        f"(uniform {act_dim * np.log(2):.3f})",
+        flush=True,
+    )
+    rows = []
+    for K in ks:
+        agent = Learner(dataclasses.replace(cfg, qne_candidates=K), obs_dim, act_dim)
+        pol = agent.policy
+        step = make_step(pol, agent.actor_tx, st, O, A, alpha, cfg.batch_size)
+
+        actor, opt = st.actor, st.actor_opt
+        key = jax.random.PRNGKey(a.seed + 7)
+        w, t0, curve = [], time.perf_counter(), []
+        for u in range(1, a.updates + 1):
+            key, k = jax.random.split(key)
+            actor, opt, wm = step(actor, opt, k)
+            w.append(wm)
+            if u % a.every == 0 or u == a.updates:
+                h, se = sampled_entropy(pol, actor, test_obs, a.samples, 1000 * a.seed)
+                w_max = float(np.mean(np.asarray(w[-min(len(w), 200) :])))
+                curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max})
+                print(
+                    f"  K={K:5d} after {u:6d} updates: sampled entropy {h:7.3f} +- {se:.3f} | largest QNE weight "
+                    f"{w_max:.3f} | {time.perf_counter() - t0:.0f} s",
+                    flush=True,
+                )
+        rows.append({"K": K, "curve": curve})
+    if a.json:
+        out = {
+            "run_dir": str(a.run_dir),
+            "env": cfg.env,
+            "step": int(meta["step"]),
+            "alpha": alpha,
+            "states": int(test_obs.shape[0]),
+            "samples": a.samples,
+            "start_entropy": h0,
+            "start_entropy_se": se0,
+            "uniform_entropy": float(act_dim * np.log(2.0)),
+            "rows": rows,
+        }
+        print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

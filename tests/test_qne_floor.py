@@ -1,0 +1,37 @@
+"""Smoke test of benchmarks/qne_floor.py (issue 12's K measurement) on the committed tiny run.
+
+Its numbers are measurements, not asserted here; this checks that it runs end to end on a real checkpoint and
+reports every K's curve with entropies no larger than the uniform policy's and QNE weights that are
+probabilities.
+"""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = str(ROOT / "benchmarks" / "qne_floor.py")
+
+
+@pytest.mark.slow
+def test_qne_floor_runs_on_a_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(ROOT / "tests" / "fixtures" / "run_v1", run)
+    cmd = [sys.executable, SCRIPT, "--run-dir", str(run), "--K", "4,8", "--updates", "4", "--every", "2"]
+    cmd += ["--states", "2", "--samples", "64", "--recent", "60", "--alpha", "0.1", "--json"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["env"] == "InvertedPendulum-v5" and out["step"] == 60 and out["alpha"] == 0.1
+    assert [r["K"] for r in out["rows"]] == [4, 8]
+    for r in out["rows"]:
+        assert [c["updates"] for c in r["curve"]] == [2, 4]
+        for c in r["curve"]:
+            assert c["entropy"] <= out["uniform_entropy"] + 1e-9 and np.isfinite(c["entropy_se"])
+            assert 1.0 / r["K"] - 1e-6 <= c["w_max"] <= 1.0 + 1e-6
+    assert out["start_entropy"] <= out["uniform_entropy"] + 1e-9
