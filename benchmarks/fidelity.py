@@ -178,7 +178,8 @@ def sample_entropy(a: np.ndarray, bins: int = 40) -> tuple[float, float]:
     is subadditive and averaging a density over bins only raises it), equal to the joint entropy where the
     dimensions are independent; (2) the Kozachenko-Leonenko 1-nearest-neighbour estimate (Kozachenko & Leonenko
     1987), H = d E[log r] + log V_d + psi(M) - psi(1) with r the distance to the nearest other sample and V_d the
-    unit ball's volume (consistent, but biased low near the box's faces and for small M)."""
+    unit ball's volume (consistent, but biased at finite M: on the narrow 6-dimensional SAC policies of
+    benchmarks/RESULTS.md it read 0.6-0.9 nats high at M = 4,000)."""
     from scipy.spatial import cKDTree
     from scipy.special import digamma, gammaln
 
@@ -563,7 +564,7 @@ def main() -> None:
     p.add_argument(
         "--target-only",
         action="store_true",
-        help="only the log pi reference and the target table (skips the log pi grid, QNE and the cost)",
+        help="only the log pi reference, the target and the sampler tables (skips the log pi grid, QNE and the cost)",
     )
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
