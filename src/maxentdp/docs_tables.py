@@ -78,7 +78,7 @@ METRIC_MEANINGS = {
     "train/logp_next": "mean estimated log π(a'|s') of the next actions (seed Eq. 7; exact for `--algo sac`); "
     "0 when neither the entropy backup nor autotuning needs it",
     "train/entropy": "`−train/logp_next`: the policy-entropy estimate on replayed next states (for a diffusion "
-    "policy it overstates the entropy of the sampled actions, by 1–2.4 nats on trained MuJoCo policies: "
+    "policy it overstates the entropy of the sampled actions, by 1–4 nats on trained MuJoCo policies: "
     "docs/algorithm.md §6)",
     "train/qne_weight_max": "mean over the batch of the largest QNE softmax weight (1/K = uniform, 1 = one "
     "candidate takes all); 0 for `--algo sac`",
