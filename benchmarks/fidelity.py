@@ -171,6 +171,12 @@ def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share
     return (*boltzmann_estimate(q, logp), mean_q_uniform)
 
 
+def standard_error(x) -> float:
+    """Standard error of the mean of ``x`` (sample std, ddof = 1, over sqrt(n)); NaN for fewer than two values."""
+    x = np.asarray(x, np.float64)
+    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
 def sample_entropy(a: np.ndarray, bins: int = 40) -> tuple[float, float]:
     """Two estimates of the differential entropy (nats) of the distribution of samples ``a`` (M, d) on the box
     [-1, 1]^d that use nothing but the samples: (1) the sum over dimensions of each marginal's histogram entropy
@@ -407,7 +413,7 @@ class Fidelity:
         h_small, *_ = run(max(M // 8, 1), 3)
         logp = self.ref_logp
         kl = logp - q_pi + log_z  # per state, one policy action each: an unbiased draw of KL(pi || p)
-        se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x)))  # noqa: E731
+        se = standard_error
         return {
             "samples": M,
             "stages": stages,
@@ -472,7 +478,7 @@ class Fidelity:
                 knn.append(h_k)
                 xent.append(-float(np.mean(np.asarray(lp, np.float64))))
             marg, knn, xent = (np.asarray(x) for x in (marg, knn, xent))
-            se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")  # noqa: E731
+            se = standard_error
             rows.append(
                 {
                     "sampler_steps": T,

@@ -38,18 +38,17 @@ from maxentdp.learner import Learner
 from maxentdp.trainer import read_run_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fidelity import sample_entropy  # noqa: E402
+from fidelity import sample_entropy, standard_error  # noqa: E402
 
 
-def sampled_entropy(policy, actor, obs, samples: int, seed: int) -> tuple[float, float]:
-    """Mean and standard error over states of the marginal-sum entropy bound of ``samples`` policy actions."""
-    sample = jax.jit(policy.sample)
+def sampled_entropy(sample, actor, obs, samples: int, seed: int) -> tuple[float, float]:
+    """Mean and standard error over states of the marginal-sum entropy bound of ``samples`` actions drawn by
+    ``sample`` (a jitted ``policy.sample``: (actor, obs, key) -> actions)."""
     h = []
     for i in range(obs.shape[0]):
         a = sample(actor, jnp.broadcast_to(obs[i], (samples, obs.shape[1])), jax.random.PRNGKey(seed + i))
         h.append(sample_entropy(np.asarray(a))[0])
-    h = np.asarray(h)
-    return float(h.mean()), float(h.std(ddof=1) / np.sqrt(len(h))) if len(h) > 1 else float("nan")
+    return float(np.mean(h)), standard_error(h)
 
 
 def make_step(pol, tx, st, O, A, alpha: float, batch: int):
@@ -98,7 +97,9 @@ def main() -> None:
     n = O.shape[0]
     rng = np.random.default_rng(a.seed)
     test_obs = O[rng.choice(np.arange(max(0, n - a.recent), n), size=min(a.states, n), replace=False)]
-    h0, se0 = sampled_entropy(base.policy, st.actor, test_obs, a.samples, 1000 * a.seed)
+    # the sampler does not depend on K: compiled once and used for every measurement
+    sample = jax.jit(base.policy.sample)
+    h0, se0 = sampled_entropy(sample, st.actor, test_obs, a.samples, 1000 * a.seed)
     print(
         f"run {a.run_dir} | {cfg.env} | checkpoint step {meta['step']} | alpha {alpha:.4g} | batch {cfg.batch_size} | "
         f"{test_obs.shape[0]} states x {a.samples} actions | sampled entropy at the checkpoint {h0:.3f} +- {se0:.3f} "
@@ -108,8 +109,7 @@ def main() -> None:
     rows = []
     for K in ks:
         agent = Learner(dataclasses.replace(cfg, qne_candidates=K), obs_dim, act_dim)
-        pol = agent.policy
-        step = make_step(pol, agent.actor_tx, st, O, A, alpha, cfg.batch_size)
+        step = make_step(agent.policy, agent.actor_tx, st, O, A, alpha, cfg.batch_size)
 
         actor, opt = st.actor, st.actor_opt
         key = jax.random.PRNGKey(a.seed + 7)
@@ -119,7 +119,7 @@ def main() -> None:
             actor, opt, wm = step(actor, opt, k)
             w.append(wm)
             if u % a.every == 0 or u == a.updates:
-                h, se = sampled_entropy(pol, actor, test_obs, a.samples, 1000 * a.seed)
+                h, se = sampled_entropy(sample, actor, test_obs, a.samples, 1000 * a.seed)
                 w_max = float(np.mean(np.asarray(w[-min(len(w), 200) :])))
                 curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max})
                 print(
