@@ -55,44 +55,41 @@ def pytest_xdist_auto_num_workers(config):
     return max(1, min(cores, MAX_WORKERS))
 
 
-# Tiny networks and budgets: the command line and the trainer are exercised end to end in seconds.
-TINY_ARGS = [
-    "--actor-hidden",
-    "32,32",
-    "--time-hidden",
-    "16,16",
-    "--fourier-features",
-    "8",
-    "--critic-hidden",
-    "32,32",
-    "--rnd-hidden",
-    "32",
-    "--rnd-embed",
-    "8",
-    "--batch-size",
-    "16",
-    "--qne-candidates",
-    "8",
-    "--logprob-samples",
-    "3",
-    "--logprob-steps",
-    "4",
-    "--diffusion-steps",
-    "5",
-    "--start-steps",
-    "50",
-    "--eval-every",
-    "100",
-    "--eval-episodes",
-    "2",
-    "--eval-candidates",
-    "3",
-    "--log-every",
-    "50",
-    "--checkpoint-every",
-    "100",
-    "--no-progress",
-]
+# Tiny networks and estimators: the agent's functions compile and run in seconds.
+TINY_NETS = dict(
+    actor_hidden=(32, 32),
+    time_hidden=(16, 16),
+    fourier_features=8,
+    critic_hidden=(32, 32),
+    batch_size=16,
+    qne_candidates=8,
+    logprob_samples=3,
+    logprob_steps=4,
+    diffusion_steps=5,
+)
+# ... with tiny budgets: the trainer is exercised end to end in seconds (keyword form, for `make_config`).
+TINY = dict(
+    TINY_NETS,
+    start_steps=50,
+    eval_every=100,
+    eval_episodes=2,
+    eval_candidates=3,
+    log_every=50,
+    checkpoint_every=100,
+)
+
+
+def as_args(options: dict) -> list[str]:
+    """`make_config` keywords as `maxentdp train` options: `actor_hidden=(32, 32)` -> `--actor-hidden 32,32`."""
+    args = []
+    for key, value in options.items():
+        text = ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+        args += ["--" + key.replace("_", "-"), text]
+    return args
+
+
+# The same on the command line, with tiny RND networks and no progress bar.
+TINY_ARGS = [*as_args(TINY), *as_args(dict(rnd_hidden=(32,), rnd_embed=8)), "--no-progress"]
 
 
 def tb_events(run_dir):

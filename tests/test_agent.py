@@ -11,28 +11,14 @@ import numpy as np
 import pytest
 from flax import serialization
 
+from conftest import TINY_NETS
 from maxentdp import diffusion as dfn
 from maxentdp import networks as nets
 from maxentdp.config import make_config
 from maxentdp.learner import RMS, Learner, alpha_loss, soft_target, ucb_select
 
 OBS, ACT = 5, 2
-TINY = dict(
-    env="Pendulum-v1",
-    actor_hidden=(32, 32),
-    time_hidden=(16, 16),
-    fourier_features=8,
-    critic_hidden=(32, 32),
-    rnd_hidden=(32,),
-    rnd_embed=8,
-    batch_size=16,
-    qne_candidates=8,
-    logprob_samples=3,
-    logprob_steps=4,
-    diffusion_steps=5,
-    steps=100,
-    start_steps=20,
-)
+TINY = dict(TINY_NETS, env="Pendulum-v1", rnd_hidden=(32,), rnd_embed=8, steps=100, start_steps=20)
 
 
 def tiny(**kw):

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import maxentdp
+from conftest import TINY
 from maxentdp import checkpoint as ckpt
 from maxentdp.errors import CheckpointError, ConfigError, RunDirError
-from test_train import TINY
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 FIXTURE = Path(__file__).parent / "fixtures" / "run_v1"

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from conftest import TINY_ARGS
+from conftest import TINY, TINY_ARGS
 from maxentdp import checkpoint as ckpt
 
 ARGS = [a for a in TINY_ARGS]
@@ -123,26 +123,11 @@ from maxentdp.config import make_config  # noqa: E402
 from maxentdp.errors import CheckpointError, NonFiniteError  # noqa: E402
 from maxentdp.trainer import resume, train  # noqa: E402
 
-TINY = dict(
-    actor_hidden=(32, 32),
-    time_hidden=(16, 16),
-    fourier_features=8,
-    critic_hidden=(32, 32),
-    batch_size=16,
-    qne_candidates=8,
-    logprob_samples=3,
-    logprob_steps=4,
-    diffusion_steps=5,
-    start_steps=50,
-    eval_every=100,
-    eval_episodes=0,
-    log_every=50,
-    checkpoint_every=50,
-)
+QUIET = {**TINY, "eval_episodes": 0, "checkpoint_every": 50}  # no evaluation, a checkpoint every 50 steps
 
 
 def cfg(env, **kw):
-    return make_config("paper", **{**TINY, "env": env, "steps": 300, **kw})
+    return make_config("paper", **{**QUIET, "env": env, "steps": 300, **kw})
 
 
 def assert_checkpoints_finite(rd):

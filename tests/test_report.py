@@ -49,7 +49,9 @@ def columns(cfg: Config) -> list:
     return ["step", *cols, *EVAL_COLUMNS]
 
 
-def make_run(root: Path, rel: str, evals, steps: int = None, trial: dict = None, log_every: int = 50, **kw) -> Path:
+def make_run(
+    root: Path, rel: str, evals, steps: int = None, trial: dict = None, log_every: int = 50, machine=None, **kw
+) -> Path:
     """A run directory whose evaluation rows are ``evals`` = [(step, return), ...]."""
     steps = steps if steps is not None else evals[-1][0]
     cfg = Config(steps=steps, log_every=log_every, **kw)
@@ -61,6 +63,7 @@ def make_run(root: Path, rel: str, evals, steps: int = None, trial: dict = None,
         "package_version": "0.1.0",
         "git_commit": None,
         "git_dirty": None,
+        **({"machine": machine} if machine is not None else {}),
     }
     (run / "config.json").write_text(json.dumps(info, indent=1))
     if trial is not None:
@@ -243,6 +246,21 @@ def test_final_evals_averages_the_last_k(tmp_path):
         assert (r["seed_mean"], r["seed_std"]) == (seed_mean, seed_std) and r["diff"] == pytest.approx(want - seed_mean)
     md = (tmp_path / "out2" / "table1.md").read_text()
     assert "last 2 evaluations" in md and f"| {seed_mean:.1f} ({seed_std:.1f}) | {40 - seed_mean:+.1f} |" in md
+
+
+def test_report_names_the_machines_of_the_runs(tmp_path):
+    """Wall times compare only on one machine: report.md counts the runs of each recorded CPU (runs written before
+    config.json had `machine` count as "not recorded"), and says nothing of machines when none is recorded."""
+    for rel, machine in [("a/seed0", {"cpu": "CPU A", "jax_backend": "cpu"}), ("a/seed1", None)]:
+        make_run(tmp_path / "runs", rel, evals_ending(5.0), env="Hopper-v5", machine=machine)
+    build_report(tmp_path / "runs", tmp_path / "out", n_bootstrap=100, figures=False)
+    assert (
+        "machines (a wall time compares only within one): CPU A (cpu) × 1, not recorded × 1."
+        in (tmp_path / "out" / "report.md").read_text()
+    )
+    shutil.rmtree(tmp_path / "runs" / "a" / "seed0")
+    build_report(tmp_path / "runs", tmp_path / "out", n_bootstrap=100, figures=False)
+    assert "machines (a wall time" not in (tmp_path / "out" / "report.md").read_text()
 
 
 def test_seed_numbers_come_from_the_data_file(tmp_path):

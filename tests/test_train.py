@@ -2,33 +2,17 @@
 
 import csv
 import json
+from importlib.metadata import version
 
+import jax
 import numpy as np
 import pytest
 
-from conftest import tb_events
+from conftest import TINY, tb_events
 from maxentdp import checkpoint as ckpt
 from maxentdp.config import make_config
 from maxentdp.errors import RunDirError
 from maxentdp.trainer import resume, train
-
-TINY = dict(
-    actor_hidden=(32, 32),
-    time_hidden=(16, 16),
-    fourier_features=8,
-    critic_hidden=(32, 32),
-    batch_size=16,
-    qne_candidates=8,
-    logprob_samples=3,
-    logprob_steps=4,
-    diffusion_steps=5,
-    start_steps=50,
-    eval_every=100,
-    eval_episodes=2,
-    eval_candidates=3,
-    log_every=50,
-    checkpoint_every=100,
-)
 
 
 def cfg(**kw):
@@ -66,6 +50,9 @@ def test_run_dir_contents_and_metrics(tmp_path):
     info = json.loads((rd / "config.json").read_text())
     assert info["config"]["env"] == "InvertedPendulum-v5" and info["resolved"]["temperature"] == 0.05
     assert info["package_version"] and "git_commit" in info
+    # what decides the numbers besides the seed: the installed versions and the machine
+    assert info["packages"]["jax"] == version("jax") and info["packages"]["mujoco"] == version("mujoco")
+    assert info["machine"]["cpu"] and info["machine"]["jax_backend"] == jax.default_backend()
     rows = list(csv.DictReader(open(rd / "metrics.csv")))
     steps = [int(r["step"]) for r in rows]
     assert steps == sorted(steps)

@@ -13,7 +13,6 @@ import dataclasses
 import json
 import math
 import signal
-import subprocess
 import sys
 import time
 import warnings
@@ -29,6 +28,7 @@ from .config import MAX_SEED, RESUME_SAFE, Config, reference_temperature, struct
 from .errors import CheckpointError, ConfigError, EnvError, EnvFailure, NonFiniteError, RunDirError
 from .learner import AgentState, Learner
 from .logger import EVAL_COLUMNS, MetricsLogger
+from .provenance import provenance
 from .replay import ReplayBuffer, predicted_nbytes
 from .rundir import default_run_dir, seed_dir, seed_group  # noqa: F401  (api.py uses the last two)
 
@@ -58,18 +58,6 @@ class _EnvRaised(Exception):
     def __init__(self, call: str, error: BaseException):
         self.call, self.error = call, error
         super().__init__(f"{call}: {type(error).__name__}: {error}")
-
-
-def git_commit() -> dict:
-    here = Path(__file__).resolve().parent
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True, timeout=5)
-        if sha.returncode == 0:
-            return {"git_commit": sha.stdout.strip(), "git_dirty": bool(dirty.stdout.strip())}
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return {"git_commit": None, "git_dirty": None}
 
 
 # --------------------------------------------------------------------------------------------
@@ -596,6 +584,7 @@ class Trainer:
                 json.dumps({"seeds": [s.cfg.seed for s in seats], "env": self.cfg.env}, indent=1),
             )
         columns = metric_columns(self.learner)
+        made_with = provenance()  # git commit, package versions, machine
         for s in seats:
             s.obs = np.asarray(s.obs, np.float32)
             s.run_dir.mkdir(parents=True, exist_ok=True)
@@ -606,10 +595,10 @@ class Trainer:
                 "config": s.given.to_dict(),
                 "resolved": s.cfg.to_dict(),
                 "package_version": __version__,
-                **git_commit(),
                 "obs_dim": self.obs_dim,
                 "act_dim": self.act_dim,
                 "jax_version": jax.__version__,
+                **made_with,
             }
             rundir.write_atomic(s.run_dir / RUN_MARKER, json.dumps(info, indent=1))
             if s.resume_step is not None and not (s.run_dir / rundir.METRICS_FILE).exists():

@@ -7,6 +7,7 @@ report (``report.md``) and is the command's entry point.
 
 from __future__ import annotations
 
+import collections
 import datetime
 from pathlib import Path
 from typing import Optional
@@ -272,6 +273,7 @@ def build_report(
     used = [r for r in runs if r.skip is None]
     used_csv = sum(r.source == "csv" for r in used)
     versions = sorted({str(r.package_version) for r in used if r.package_version})
+    machines = collections.Counter(r.machine or "not recorded" for r in used if r.source == "dir")
     sources = ([f"`{runs_dir.resolve()}`"] if runs_dir is not None else []) + [f"`{p.resolve()}`" for p in evaluations]
     found = (
         f"{len(dir_runs)} run directories found, {len(used) - used_csv} used, "
@@ -298,6 +300,12 @@ def build_report(
         f"Generated {now} by maxentdp {__version__} (`maxentdp report`) from {' and '.join(sources)}: "
         + found
         + (f"; the runs were written by maxentdp {', '.join(versions)}" if versions else "")
+        + (
+            "; machines (a wall time compares only within one): "
+            + ", ".join(f"{m} × {n}" for m, n in sorted(machines.items()))
+            if set(machines) - {"not recorded"}
+            else ""
+        )
         + ".",
         "",
         '## Definition of "final"',

@@ -120,6 +120,7 @@ class Run:
     experiment: Optional[str] = None
     resolved: dict = field(default_factory=dict)
     package_version: Optional[str] = None
+    machine: Optional[str] = None  # "CPU model (backend)" from config.json's `machine`; None before it was recorded
     series: dict = field(default_factory=dict)  # column -> (steps array, values array), finite cells only
     wall: dict = field(default_factory=dict)  # evaluation step -> training wall seconds so far (wall.csv)
     source: str = "dir"  # "dir": a run directory; "csv": rows of an evaluations.csv
@@ -179,6 +180,9 @@ def load_run(run_dir: Path, runs_dir: Path) -> Run:
     run.steps = int(resolved.get("steps") or trial.get("steps") or 0)
     run.experiment = trial.get("experiment")
     run.package_version = info.get("package_version")
+    machine = info.get("machine")
+    if isinstance(machine, dict) and machine.get("cpu"):
+        run.machine = f"{machine['cpu']} ({machine.get('jax_backend', '?')})"
     if not (run_dir / rundir.METRICS_FILE).is_file():
         run.skip = f"no {rundir.METRICS_FILE} (the run never started logging)"
         return run

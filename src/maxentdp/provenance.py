@@ -1,0 +1,84 @@
+"""What a run was made with: the git commit of the code, the versions of the packages that decide its numbers,
+and the machine (saved in every run's ``config.json``).
+
+A seed fixes a run only together with these: the same seed and configuration give bitwise-identical results
+on the same machine and versions, but XLA compiles for the CPU it runs on, so another processor (or another
+jaxlib or MuJoCo) rounds differently and, after a few thousand updates, the run follows another trajectory
+(README, "Reliability"; ``benchmarks/RESULTS.md``, fifteenth session).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+# The distributions whose versions change a run's numbers (maxentdp's own version is saved beside them).
+PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy", "gymnasium", "mujoco")
+
+
+def git_commit() -> dict:
+    """``git_commit`` and ``git_dirty`` of the checkout this package runs from (both None outside git)."""
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True, timeout=5)
+        if sha.returncode == 0:
+            return {"git_commit": sha.stdout.strip(), "git_dirty": bool(dirty.stdout.strip())}
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"git_commit": None, "git_dirty": None}
+
+
+def package_versions() -> dict[str, str | None]:
+    """The installed version of each of :data:`PACKAGES` (None for one that is not installed)."""
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def cpu_model() -> str:
+    """The processor's name: ``model name`` of ``/proc/cpuinfo`` on Linux, else what :mod:`platform` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine() -> dict:
+    """The host and the JAX devices a run computes on."""
+    import jax
+
+    devices = jax.devices()
+    return {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpu_count": _cpu_count(),
+        "jax_backend": jax.default_backend(),
+        "devices": sorted({d.device_kind for d in devices}),
+        "device_count": len(devices),
+    }
+
+
+def _cpu_count() -> int:
+    """The cores this process may use (its affinity mask on Linux)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def provenance() -> dict:
+    """Everything above, as ``config.json`` holds it: ``git_commit``, ``git_dirty``, ``packages``, ``machine``."""
+    return {**git_commit(), "packages": package_versions(), "machine": machine()}
