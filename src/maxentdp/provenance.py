@@ -16,6 +16,8 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
+import jax
+
 # The distributions whose versions change a run's numbers (maxentdp's own version is saved beside them).
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy", "gymnasium", "mujoco")
 
@@ -58,8 +60,6 @@ def cpu_model() -> str:
 
 def machine() -> dict:
     """The host and the JAX devices a run computes on."""
-    import jax
-
     devices = jax.devices()
     return {
         "python": platform.python_version(),
