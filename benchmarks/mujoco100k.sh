@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The mujoco-100k study (issue 12) in the order that gives a useful picture soonest, one trial at a
-# time (two JAX processes on 2 cores only slow each other). Rerun it to resume: finished trials are
-# skipped, interrupted ones resume from their newest checkpoint.
+# time (two JAX processes on 2 cores only slow each other), then its cause runs (mujoco-100k-causes).
+# Rerun it to resume: finished trials are skipped, interrupted ones resume from their newest checkpoint.
 #
 #   bash benchmarks/mujoco100k.sh [RUNS_DIR [SWEEP OPTIONS...]]        # default runs/
 #   maxentdp report RUNS_DIR/mujoco-100k --out report-100k/ --threshold Hopper-v5=1000 --threshold HalfCheetah-v5=3000
@@ -20,12 +20,15 @@ EXTRA=("$@")
 # A stage whose trials failed (exit 1, reported in its summary) does not hold up the next one; a stop
 # (130) or a configuration error (2) ends the script.
 stage() {
-  echo "== $(date '+%F %T') stage: $*" >&2
-  maxentdp sweep mujoco-100k --runs-dir "$RUNS" --order seed "$@" "${EXTRA[@]}"
+  local experiment="$1"
+  shift
+  echo "== $(date '+%F %T') stage: $experiment $*" >&2
+  maxentdp sweep "$experiment" --runs-dir "$RUNS" --order seed "$@" "${EXTRA[@]}"
   rc=$?
   if [ "$rc" -ne 0 ] && [ "$rc" -ne 1 ]; then exit "$rc"; fi
 }
-stage --seeds 0,1 --only '*/vanilla' --only '*/sac'   # required: lite and SAC, seeds 0 and 1
-stage --seeds 0 --only '*/auto-alpha'                 # then auto-alpha, seed 0
-stage --seeds 2 --only '*/vanilla' --only '*/sac'     # then seed 2 of lite and SAC
-stage                                                 # then the rest (auto-alpha seeds 1 and 2)
+stage mujoco-100k --seeds 0,1 --only '*/vanilla' --only '*/sac'  # required: lite and SAC, seeds 0, 1
+stage mujoco-100k --seeds 0 --only '*/auto-alpha'                # then auto-alpha, seed 0
+stage mujoco-100k --seeds 2 --only '*/vanilla' --only '*/sac'    # then seed 2 of lite and SAC
+stage mujoco-100k                                                # then the rest (auto-alpha seeds 1, 2)
+stage mujoco-100k-causes                                         # then the cause runs (K = 128, seed 0)

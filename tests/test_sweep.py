@@ -316,3 +316,37 @@ def test_a_changed_experiment_file_is_kept_once_beside_the_first(tmp_path, capsy
     Path(exp).write_text(first)  # back to the first version: nothing new
     assert main(sweep) == 0
     assert sorted((runs / "tiny").glob("experiment*.toml")) == kept
+
+
+def test_study_driver_runs_its_stages_in_order_and_stops_on_a_stop(tmp_path):
+    """benchmarks/mujoco100k.sh: the study's stages, then its cause runs, each with the options given after RUNS_DIR;
+    a failed stage (exit 1) does not hold up the next one, a stop (130) ends the script with its code."""
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "mujoco100k.sh"
+    fake_bin, log = tmp_path / "bin", tmp_path / "calls.txt"
+    fake_bin.mkdir()
+    fake = fake_bin / "maxentdp"  # records its arguments, exits with the code for the n-th call in CODES
+    fake.write_text(
+        '#!/usr/bin/env bash\necho "$*" >> "$LOG"\nn=$(wc -l < "$LOG")\n'
+        'codes=($CODES)\nexit "${codes[$((n - 1))]:-0}"\n'
+    )
+    fake.chmod(0o755)
+
+    def drive(codes):
+        log.unlink(missing_ok=True)
+        env = {**os.environ, "PATH": f"{fake_bin}{os.pathsep}{os.environ['PATH']}", "LOG": str(log), "CODES": codes}
+        cmd = ["bash", str(script), "RUNS", "--skip-recorded", "rec.csv"]
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+        return done.returncode, log.read_text().splitlines()
+
+    rc, calls = drive("1 0 0 0 0")
+    assert rc == 0
+    common, extra = "--runs-dir RUNS --order seed", "--skip-recorded rec.csv"
+    assert calls == [
+        f"sweep mujoco-100k {common} --seeds 0,1 --only */vanilla --only */sac {extra}",
+        f"sweep mujoco-100k {common} --seeds 0 --only */auto-alpha {extra}",
+        f"sweep mujoco-100k {common} --seeds 2 --only */vanilla --only */sac {extra}",
+        f"sweep mujoco-100k {common} {extra}",
+        f"sweep mujoco-100k-causes {common} {extra}",
+    ]
+    rc, calls = drive("0 130")
+    assert rc == 130 and len(calls) == 2
