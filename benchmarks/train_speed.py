@@ -3,6 +3,10 @@
     python benchmarks/train_speed.py --env HalfCheetah-v5 --preset paper --updates 60
     python benchmarks/train_speed.py --memory --env Humanoid-v5 --buffer 1000000
     python benchmarks/train_speed.py --env Hopper-v5 --preset lite --algo sac --updates 500
+    python benchmarks/train_speed.py --env Walker2d-v5 --preset lite --qne-candidates 128 --updates 400
+
+Any other option of ``maxentdp train`` (``--qne-candidates``, ``--batch-size``, ...) sets that field of the
+preset, so a configuration of an experiment file's variant is timed as it trains.
 
 Speed: trains ``--warmup`` random steps then ``--updates`` learning steps (no evaluation) with every
 update synchronised, and prints environment steps per second after warm-up and the share of that
@@ -24,15 +28,18 @@ import jax
 import numpy as np
 
 from maxentdp import envs
+from maxentdp.cli import add_config_options
 from maxentdp.config import make_config
+from maxentdp.errors import ConfigError
 from maxentdp.learner import Learner
 from maxentdp.replay import ReplayBuffer, predicted_nbytes
 from maxentdp.trainer import train
 
 
-def speed(a) -> dict:
+def speed(a, overrides: dict) -> dict:
     cfg = make_config(
         a.preset,
+        **overrides,
         env=a.env,
         algo=a.algo,
         steps=a.warmup + a.updates,
@@ -43,11 +50,13 @@ def speed(a) -> dict:
     )
     with tempfile.TemporaryDirectory() as d:
         s = train(cfg, Path(d) / "run", progress=False, quiet=True, sync_timing=True)
+        saved = json.loads((Path(d) / "run" / "config.json").read_text())["config"]  # what it trained with
     sps = s["learning_steps"] / s["learning_wall_s"]
     return {
         "env": a.env,
         "preset": a.preset,
         "algo": a.algo,
+        "overrides": {k: saved[k] for k in overrides},
         "platform": jax.devices()[0].platform,
         "warmup": a.warmup,
         "ms_per_step": round(1e3 / sps, 3),
@@ -104,8 +113,19 @@ def main():
     p.add_argument("--updates", type=int, default=60)
     p.add_argument("--memory", action="store_true")
     p.add_argument("--buffer", type=int, default=1_000_000)
-    a = p.parse_args()
-    r = memory(a) if a.memory else speed(a)
+    a, rest = p.parse_known_args()
+    q = argparse.ArgumentParser(prog=p.prog, add_help=False)  # the train options, e.g. --qne-candidates 128
+    add_config_options(q)
+    overrides = vars(q.parse_args(rest))
+    fixed = {"env", "algo", "steps", "start_steps", "eval_episodes", "log_every", "checkpoint_every"}
+    if clash := sorted(fixed & set(overrides)):
+        p.error(f"{', '.join(clash)} are set by this benchmark (--env, --algo, --warmup, --updates); drop them.")
+    if a.memory and overrides:
+        p.error("--memory times a preset's update alone; run it without train options.")
+    try:
+        r = memory(a) if a.memory else speed(a, overrides)
+    except ConfigError as e:
+        p.error(str(e))
     for k, v in r.items():
         print(f"{k:34s} {v}")
     print(json.dumps(r))
