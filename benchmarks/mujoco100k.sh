@@ -31,4 +31,6 @@ stage mujoco-100k --seeds 0,1 --only '*/vanilla' --only '*/sac'  # required: lit
 stage mujoco-100k --seeds 0 --only '*/auto-alpha'                # then auto-alpha, seed 0
 stage mujoco-100k --seeds 2 --only '*/vanilla' --only '*/sac'    # then seed 2 of lite and SAC
 stage mujoco-100k                                                # then the rest (auto-alpha seeds 1, 2)
-stage mujoco-100k-causes                                         # then the cause runs (K = 128, seed 0)
+stage mujoco-100k-causes --seeds 0                               # then the cause runs (K = 128): seed 0,
+stage mujoco-100k-causes --only 'HalfCheetah-v5/*'               # HalfCheetah's seeds 1, 2,
+stage mujoco-100k-causes                                         # and Walker2d's

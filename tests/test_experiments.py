@@ -54,16 +54,16 @@ def test_sac_baseline_and_every_shipped_file_loads():
 
 
 def test_mujoco_100k_causes_differ_from_the_lite_trials_in_one_option_each():
-    # a cause run measures one shortcut's price: the same trial as mujoco-100k's lite seed 0 but for that option
+    # a cause run measures one shortcut's price: the same trial as mujoco-100k's lite trial of its task and seed
+    # but for that option
     causes = experiments.load("mujoco-100k-causes").trials
     assert {(t.env, t.variant, t.seed) for t in causes} == {
-        ("HalfCheetah-v5", "qne-128", 0),
-        ("Walker2d-v5", "qne-128", 0),
+        (env, "qne-128", seed) for env in ("HalfCheetah-v5", "Walker2d-v5") for seed in (0, 1, 2)
     }
-    lite = {t.env: t.config for t in experiments.load("mujoco-100k", seeds=[0], only=["*/vanilla"]).trials}
+    lite = {(t.env, t.seed): t.config for t in experiments.load("mujoco-100k", only=["*/vanilla"]).trials}
     for t in causes:
-        assert lite[t.env].qne_candidates == 32 and t.config.qne_candidates == 128
-        assert t.config == dataclasses.replace(lite[t.env], qne_candidates=128)
+        assert lite[t.env, t.seed].qne_candidates == 32 and t.config.qne_candidates == 128
+        assert t.config == dataclasses.replace(lite[t.env, t.seed], qne_candidates=128)
 
 
 def test_overrides_and_only():

@@ -338,7 +338,7 @@ def test_study_driver_runs_its_stages_in_order_and_stops_on_a_stop(tmp_path):
         done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
         return done.returncode, log.read_text().splitlines()
 
-    rc, calls = drive("1 0 0 0 0")
+    rc, calls = drive("1 0 0 0 0 0 0")
     assert rc == 0
     common, extra = "--runs-dir RUNS --order seed", "--skip-recorded rec.csv"
     assert calls == [
@@ -346,6 +346,8 @@ def test_study_driver_runs_its_stages_in_order_and_stops_on_a_stop(tmp_path):
         f"sweep mujoco-100k {common} --seeds 0 --only */auto-alpha {extra}",
         f"sweep mujoco-100k {common} --seeds 2 --only */vanilla --only */sac {extra}",
         f"sweep mujoco-100k {common} {extra}",
+        f"sweep mujoco-100k-causes {common} --seeds 0 {extra}",
+        f"sweep mujoco-100k-causes {common} --only HalfCheetah-v5/* {extra}",
         f"sweep mujoco-100k-causes {common} {extra}",
     ]
     rc, calls = drive("0 130")
