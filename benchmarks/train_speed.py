@@ -36,10 +36,9 @@ from maxentdp.replay import ReplayBuffer, predicted_nbytes
 from maxentdp.trainer import train
 
 
-def speed(a, overrides: dict) -> dict:
-    cfg = make_config(
-        a.preset,
-        **overrides,
+def own_fields(a) -> dict:
+    """The config fields this benchmark sets itself from its own options (a train option may not set them)."""
+    return dict(
         env=a.env,
         algo=a.algo,
         steps=a.warmup + a.updates,
@@ -48,6 +47,10 @@ def speed(a, overrides: dict) -> dict:
         log_every=max(1, a.updates // 4),
         checkpoint_every=a.warmup + a.updates,
     )
+
+
+def speed(a, overrides: dict) -> dict:
+    cfg = make_config(a.preset, **overrides, **own_fields(a))
     with tempfile.TemporaryDirectory() as d:
         s = train(cfg, Path(d) / "run", progress=False, quiet=True, sync_timing=True)
         saved = json.loads((Path(d) / "run" / "config.json").read_text())["config"]  # what it trained with
@@ -117,8 +120,7 @@ def main():
     q = argparse.ArgumentParser(prog=p.prog, add_help=False)  # the train options, e.g. --qne-candidates 128
     add_config_options(q)
     overrides = vars(q.parse_args(rest))
-    fixed = {"env", "algo", "steps", "start_steps", "eval_episodes", "log_every", "checkpoint_every"}
-    if clash := sorted(fixed & set(overrides)):
+    if clash := sorted(own_fields(a).keys() & overrides.keys()):
         p.error(f"{', '.join(clash)} are set by this benchmark (--env, --algo, --warmup, --updates); drop them.")
     if a.memory and overrides:
         p.error("--memory times a preset's update alone; run it without train options.")
