@@ -1,6 +1,6 @@
 """Fingerprint of the trainer's behaviour: fixed-seed runs whose outputs must not change in a refactor.
 
-Runs ``maxentdp train`` for the configurations named by issue 13's acceptance check (preset ``fast``
+Runs ``maxentdp train`` for a fixed set of configurations (preset ``fast``
 on InvertedPendulum-v5: plain MaxEntDP, ``--auto-alpha --rnd --critics 5 --ucb-coef 0.1``, and
 ``--algo sac``), then a resume (the same run split at half its steps), and prints the SHA-256 of each
 run's ``metrics.csv`` and final checkpoint's agent state. Compare two versions of the code with::

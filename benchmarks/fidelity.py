@@ -1,4 +1,4 @@
-"""How much the cheap estimators lose, measured on a trained policy (issue 12).
+"""How much the cheap estimators lose, measured on a trained policy.
 
     python benchmarks/fidelity.py --run-dir RUN [--states 64] [--target-only] [--json]
 
@@ -7,7 +7,7 @@ checkpoint gives the trained noise network and target critics, and its replay bu
 States are drawn from the newest ``--recent`` transitions (where the policy now goes), and the
 actions are the policy's own samples a ~ pi(.|s), as in the critic target. Five measurements:
 
-1. **log pi (seed Eq. 7)** for each (rule, N, T) of a grid that includes the paper's (paper rule,
+1. **log pi (docs/algorithm.md §6)** for each (rule, N, T) of a grid that includes the paper's (paper rule,
    N = 50, T = 20), against a reference: the midpoint rule at ``--ref-T`` grid steps and
    ``--ref-N`` noise samples per step. The reference is shown to have converged by computing it
    also at half the grid steps (quadrature change) and with an independent noise draw (Monte-Carlo
@@ -17,7 +17,7 @@ actions are the policy's own samples a ~ pi(.|s), as in the critic target. Five 
    independent noise draws (root-mean over states), rmse.
    Both rules integrate over the same truncated log-SNR range, so the reference measures the
    discretisation and Monte-Carlo error of the estimate, not the truncation.
-2. **QNE target eps* (seed Eq. 4)** for K candidates against K = ``--ref-K`` (8192), at the run's
+2. **QNE target eps* (docs/algorithm.md §5)** for K candidates against K = ``--ref-K`` (8192), at the run's
    temperature, on (state, replay action, noise level) triples as in the actor update: relative
    error ||eps*_K - eps*_ref|| / ||eps*_ref|| (median and mean over triples; the mean is dominated by
    triples whose eps*_ref is near 0) and rel_rms = sqrt(sum ||eps*_K - eps*_ref||^2 / sum ||eps*_ref||^2)

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The prepared accelerator check of issue 4 (and issue 5's multi-seed goal): one script, ~8 minutes
+# The prepared accelerator check (update speed, and several seeds against one): one script, ~8 minutes
 # on one H100, with a CUDA build of JAX installed (`pip install -e . "jax[cuda12]"`).
 #
 #   bash benchmarks/gpu.sh [OUT_DIR]        # writes OUT_DIR/*.json and OUT_DIR/gpu.log

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The mujoco-100k study (issue 12) in the order that gives a useful picture soonest, one trial at a
+# The mujoco-100k study in the order that gives a useful picture soonest, one trial at a
 # time (two JAX processes on 2 cores only slow each other), then its cause runs (mujoco-100k-causes).
 # Rerun it to resume: finished trials are skipped, interrupted ones resume from their newest checkpoint.
 #

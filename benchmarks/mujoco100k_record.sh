@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Record the mujoco-100k study's finished trials in the repository (issue 12), so that a lost machine loses
+# Record the mujoco-100k study's finished trials in the repository, so that a lost machine loses
 # only its unfinished trial:
 #   - each trial under RUNS_DIR/mujoco-100k/ (and RUNS_DIR/mujoco-100k-causes/, when there) evaluated at its step
 #     budget has its small files (config.json, trial.json, metrics.csv, wall.csv; no checkpoints) copied to
@@ -46,7 +46,7 @@ maxentdp report "$ARCHIVE" --evaluations "$RECORD" --out "$OUT" \
   --threshold Hopper-v5=1000 --threshold HalfCheetah-v5=3000
 cp "$OUT/evaluations.csv" "$RECORD"
 cp "$OUT/fig1_learning_curves.png" benchmarks/data/mujoco-100k-fig1.png
-# The study's standing summary, rewritten whole each time (the RESULTS.md sections keep each session's reading).
+# The study's standing summary, rewritten whole each time (the dated sections of RESULTS.md keep each day's reading).
 SUMMARY=benchmarks/data/mujoco-100k-summary.md
 N_EVALS=$(($(wc -l < "$RECORD") - 1))
 {
@@ -55,7 +55,7 @@ N_EVALS=$(($(wc -l < "$RECORD") - 1))
   echo "Written by \`bash benchmarks/mujoco100k_record.sh\` on $(date -u '+%F %H:%M') UTC from the record"
   echo "(\`mujoco-100k.csv\`, $N_EVALS evaluations) and the archived run files (\`mujoco-100k-runs/\`):"
   echo "\`maxentdp report\`'s tables, unedited. What they mean, the causes of the missed targets and the time to"
-  echo "return with per-step times measured alone: [benchmarks/RESULTS.md](../RESULTS.md), the mujoco-100k sections."
+  echo "return with per-step times measured alone: [docs/results/mujoco-100k.md](../../docs/results/mujoco-100k.md)."
   echo
   cat "$OUT/table1.md"
   echo

@@ -12,7 +12,7 @@ agent and a random batch at the paper sizes:
   variation distance between the float32 weights and the reduced-precision ones at alpha = 0.2
   (HalfCheetah's temperature) and at larger alphas, which stand for critics whose values differ
   less across a state's candidates — 0 is the same weighting, 1 a disjoint one;
-* the log-probability estimate log pi(a'|s') (seed Eq. 7) of the policy's own next actions:
+* the log-probability estimate log pi(a'|s') (docs/algorithm.md §6) of the policy's own next actions:
   mean |d log pi| in nats, next to the spread (std) of log pi over the batch;
 * the update's time with each (bfloat16 only; emulated TF32 is not a speed).
 

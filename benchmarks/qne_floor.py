@@ -1,10 +1,10 @@
-"""How narrow QNE with K candidates can make a trained diffusion policy, against fixed critics (issue 12).
+"""How narrow QNE with K candidates can make a trained diffusion policy, against fixed critics.
 
     python benchmarks/qne_floor.py --run-dir RUN [--alpha A] [--K 32,128] [--updates 1000] [--json]
 
 A cause measurement that costs minutes where a training run with another K costs hours. From the newest
 checkpoint of ``RUN`` (a `maxentdp` run), the actor alone goes on training for ``--updates`` steps of the run's own
-actor update (seed Eq. 3-4, QNE with the checkpoint's *target* critics, held fixed; replay (s, a) pairs drawn
+actor update (docs/algorithm.md §5: QNE with the checkpoint's *target* critics, held fixed; replay (s, a) pairs drawn
 uniformly from the checkpoint's replay buffer, batch = the run's; Adam continued from the checkpoint's moments and
 learning-rate schedule) once for each K of ``--K``, at the temperature ``--alpha`` (default: the checkpoint's α).
 Every ``--every`` updates it measures the entropy of the policy's sampled actions at ``--states`` fixed states

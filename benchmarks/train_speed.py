@@ -1,4 +1,4 @@
-"""Whole-training speed and memory at a preset (issue 4).
+"""Whole-training speed and memory at a preset.
 
     python benchmarks/train_speed.py --env HalfCheetah-v5 --preset paper --updates 60
     python benchmarks/train_speed.py --memory --env Humanoid-v5 --buffer 1000000

@@ -126,7 +126,7 @@ def bench_env(
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="paper")
-    p.add_argument("--env", default="HalfCheetah-v5", help="an env id, or 'all' for the seed's six tasks")
+    p.add_argument("--env", default="HalfCheetah-v5", help="an env id, or 'all' for the six MuJoCo tasks")
     p.add_argument("--updates", type=int, default=20, help="timed updates after the first (compiling) one")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument(

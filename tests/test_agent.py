@@ -280,6 +280,7 @@ def test_blocked_and_flat_layouts_make_the_same_update(extra):
         np.testing.assert_allclose(x, y, rtol=2e-5, atol=2e-6)
 
 
+@pytest.mark.slow  # ~100 s on 2 cores: it compiles the update over two seeds in both layouts
 def test_seeds_mapped_one_after_the_other_equal_the_vmapped_seeds():
     # update_many / act_many: lax.map over the seed axis (blocked layout) against vmap (flat layout).
     c = tiny(critics=3, ucb_coef=0.1)

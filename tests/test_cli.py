@@ -95,8 +95,20 @@ def test_resume_help_lists_exactly_the_resume_safe_options():
     assert set(re.findall(r"--[a-z][a-z0-9-]*", action.help)) == {"--" + n.replace("_", "-") for n in RESUME_SAFE}
 
 
-def test_algo_choices_come_from_the_algorithm_list():
-    assert next(o for o in OPTIONS if o.name == "algo").choices == tuple(config.algorithms()) == ("maxentdp", "sac")
+def test_algo_offers_exactly_the_registered_policies_and_each_one_loads():
+    # what `--algo` offers on the command line is the policy registry, and every registered name resolves to a
+    # policy class the learner can build (a registry line naming a missing module or class fails here)
+    from maxentdp import policies
+    from maxentdp.learner import policy_class
+
+    action = next(a for a in _train_parser()._actions if a.dest == "algo")
+    assert tuple(action.choices) == tuple(policies.POLICIES) == ("maxentdp", "sac")
+    for name in action.choices:
+        cls = policy_class(name)
+        assert isinstance(cls, type) and cls.__module__.startswith("maxentdp.policies."), name
+        assert all(callable(getattr(cls, m, None)) for m in ("init", "sample", "eval_action")), name
+    with pytest.raises(ValueError, match="unknown algorithm 'ddpg'.*maxentdp, sac"):
+        policy_class("ddpg")
 
 
 def _valid_other_value(o):

@@ -12,7 +12,7 @@ from maxentdp import diffusion as dfn
 log_prob = jax.jit(dfn.log_prob, static_argnums=(0, 3, 4, 5), static_argnames="map_steps")
 
 # ---------------------------------------------------------------------------------------------
-# Closed-form helpers: a Gaussian policy N(mu, sig^2 I) well inside the box. Its noisy marginals
+# Closed forms: a Gaussian policy N(mu, sig^2 I) well inside the box. Its noisy marginals
 # are N(sqrt(ab) mu, (ab sig^2 + 1 - ab) I), so the optimal noise prediction is
 # E[eps | a_t] = sqrt(1 - ab) (a_t - sqrt(ab) mu) / (ab sig^2 + 1 - ab).
 # ---------------------------------------------------------------------------------------------
@@ -111,7 +111,7 @@ def test_logprob_midpoint_rule_is_accurate_at_T20(sig, d):
 
 
 def test_logprob_narrow_policy_sigma_0p1_d2():
-    # docs/algorithm.md §6 / issue 3: at T = 20, N = 50 the paper rule is off by over a nat, the midpoint rule is not.
+    # docs/algorithm.md §6: at T = 20, N = 50 the paper rule is off by over a nat, the midpoint rule is not.
     mu, sig = jnp.array([0.2, -0.1]), 0.1
     a = policy_samples(mu, sig, 512)
     true = gauss_logpdf(np.asarray(a), np.asarray(mu), sig).mean()

@@ -1,4 +1,4 @@
-"""Experiment files: the shipped grid of the seed's study, overrides, and clear errors for bad files."""
+"""Experiment files: the shipped grid of the extension study, overrides, and clear errors for bad files."""
 
 import collections
 import dataclasses

@@ -1,4 +1,4 @@
-"""Smoke test of benchmarks/fidelity.py (issue 12's estimator-fidelity benchmark) on the committed tiny run.
+"""Smoke test of benchmarks/fidelity.py (the estimator-fidelity benchmark) on the committed tiny run.
 
 The benchmark's numbers are measurements, not asserted here; this checks that it runs end to end on a real
 checkpoint and that what it reports is internally consistent (every grid setting measured, weights that are

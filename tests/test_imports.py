@@ -80,13 +80,37 @@ def test_the_package_runs_only_the_configuration_at_import():
     tree = ast.parse((SRC / "__init__.py").read_text())
     top = {n.module for n in tree.body if isinstance(n, ast.ImportFrom)}
     top |= {a.name for n in tree.body if isinstance(n, ast.Import) for a in n.names}
-    assert top <= {"config"}, top
+    assert top <= {"_version", "config"}, top
     graph, seen, todo = import_graph(SRC, parents=True), set(), ["maxentdp.config"]
     while todo:
         m = todo.pop()
         seen.add(m)
         todo += [d for d in graph[m] if d not in seen]
     assert "maxentdp" not in seen, "the configuration imports the package back"
+
+
+def test_no_module_imports_the_package_itself():
+    # `from . import __version__` in a module runs maxentdp/__init__.py first (and closes a cycle when the package
+    # imports that module); the version lives in maxentdp/_version.py, which imports nothing
+    graph = import_graph(SRC, parents=True)
+    importers = sorted(m for m, deps in graph.items() if m != "maxentdp" and "maxentdp" in deps)
+    assert not importers, f"{importers} import from the package itself: import from its module instead"
+    assert "maxentdp._version" in graph["maxentdp.checkpoint"] and not graph["maxentdp._version"]
+
+
+def test_the_installed_version_is_the_package_version():
+    import importlib.metadata
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:
+        import tomli as tomllib
+
+    project = tomllib.loads((SRC.parent.parent / "pyproject.toml").read_text())
+    # pyproject.toml declares no version of its own: setuptools reads maxentdp/_version.py
+    assert "version" not in project["project"] and "version" in project["project"]["dynamic"]
+    assert project["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "maxentdp._version.__version__"}
+    assert importlib.metadata.version("maxentdp") == maxentdp.__version__
 
 
 def test_the_check_finds_a_cycle_closed_inside_a_function(tmp_path):

@@ -10,8 +10,8 @@ from maxentdp.trainer import train
 
 # Pendulum-v1, fast preset, 5,000 steps: seeds 0, 1, 2 measured on 2026-12-14 reached -96, -152, -149
 # at step 5,000 (and -1544, -1518, -1663 at step 2,000, before learning took hold).
-# 4,000 steps would be cheaper but is too early: seed 2 was still at -1473 there (benchmarks/RESULTS.md, eleventh
-# session; seeds 0 and 1: -105, -161).
+# 4,000 steps would be cheaper but is too early: seed 2 was still at -1473 there (benchmarks/RESULTS.md,
+# 2026-12-18; seeds 0 and 1: -105, -161).
 THRESHOLD = -500.0
 
 

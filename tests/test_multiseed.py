@@ -32,6 +32,7 @@ def assert_rows_close(a, b, rtol=1e-3, atol=1e-4):
                 )
 
 
+@pytest.mark.slow  # ~100 s on 2 cores: three trainings with all three extensions, and a resume
 def test_seeds_match_separate_runs_and_resume(tmp_path):
     multi = train(cfg(**{**EXTRA, "steps": 100}), tmp_path / "multi", seeds=[0, 3], progress=False, quiet=True)
     assert multi["compiles"] == 1 and multi["seeds"] == [0, 3]

@@ -1,4 +1,4 @@
-"""Smoke test of benchmarks/qne_floor.py (issue 12's K measurement) on the committed tiny run.
+"""Smoke test of benchmarks/qne_floor.py (the K measurement) on the committed tiny run.
 
 Its numbers are measurements, not asserted here; this checks that it runs end to end on a real checkpoint and
 reports every K's curve with entropies no larger than the uniform policy's and QNE weights that are

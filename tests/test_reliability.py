@@ -262,10 +262,52 @@ def test_a_newer_checkpoint_format_is_refused_clearly(tmp_path):
         evaluate_run(rd, episodes=1)
 
 
-def test_checkpoints_hold_no_pickles():
-    for path in ckpt.list_checkpoints(os.path.join(FIXTURE, "checkpoints")):
-        with np.load(path / "host.npz", allow_pickle=False) as z:
-            assert all(z[k].dtype != object for k in z.files)
+class _Planted:
+    """Unpickling this object creates the file ``path``: the sign that a load ran pickled code."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        from pathlib import Path
+
+        return (Path.touch, (Path(self.path),))
+
+
+def test_a_checkpoint_holding_a_pickle_is_never_unpickled(tmp_path):
+    # a newer checkpoint whose host.npz holds a pickled object (with a valid checksum, as a tampered or foreign file
+    # would) is refused as unreadable, without running the pickle, and the older valid checkpoint is used
+    import hashlib
+    import io
+    import shutil
+
+    from flax import serialization
+
+    rd = tmp_path / "run"
+    shutil.copytree(FIXTURE, rd)
+    good = ckpt.list_checkpoints(rd / "checkpoints")[-1]
+    planted = good.with_name("step_000000061")
+    shutil.copytree(good, planted)
+    marker = tmp_path / "unpickled"
+    with np.load(good / "host.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["replay/obs"] = np.array([_Planted(marker)], dtype=object)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    (planted / "host.npz").write_bytes(buf.getvalue())
+    meta = json.loads((planted / "meta.json").read_text())
+    meta["step"], meta["sha256"]["host.npz"] = 61, hashlib.sha256(buf.getvalue()).hexdigest()
+    (planted / "meta.json").write_text(json.dumps(meta))
+
+    target = serialization.msgpack_restore((good / "agent.msgpack").read_bytes())
+    with pytest.warns(UserWarning, match="step_000000061 is unreadable.*allow_pickle"):
+        loaded, _, host = ckpt.load_latest(rd / "checkpoints", target)
+    assert loaded["step"] == 60 and all(v.dtype != object for v in host.values())
+    assert not marker.exists()
+    # the planted file does carry a live pickle: a loader that allowed pickles would have run it
+    with np.load(planted / "host.npz", allow_pickle=True) as z:
+        z["replay/obs"]
+    assert marker.exists()
 
 
 # (env, exit status, this project's message, Gymnasium's checker: "ok", "FAIL" or None = not reached)

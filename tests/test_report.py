@@ -34,7 +34,7 @@ PAPER = tomllib.loads((PACKAGE / "data" / "paper.toml").read_text())
 
 
 def seed_number(env: str, variant: str) -> tuple:
-    """The seed report's (mean, std) of an environment name and variant, as the data file gives it."""
+    """The extension study's (mean, std) of an environment name and variant, as the data file gives it."""
     v = PAPER["seed_table1"][env][variant]
     return v[0], (v[1] if len(v) > 1 else None)
 
@@ -193,7 +193,7 @@ def test_table_numbers(report):
     assert r["iqm"] == pytest.approx((2 + 3 + 4) / 3)  # 25% trimmed from each end of 5 values: the middle 3
     assert r["iqm"] == pytest.approx(trim_mean(finals, 0.25))
     assert r["iqm_lo"] <= 3.0 <= r["iqm_hi"] and r["iqm_lo"] >= 1 and r["iqm_hi"] <= 100
-    # these runs are configured for 300 steps, not the seed's 1e6: its numbers are not shown beside them
+    # these runs are configured for 300 steps, not the extension study's 1e6: its numbers are not shown beside them
     # (tests/test_report_study.py checks them beside 1e6-step runs)
     assert math.isnan(r["seed_mean"]) and math.isnan(r["seed_std"]) and math.isnan(r["diff"])
     assert not r["incomplete"]
@@ -201,10 +201,10 @@ def test_table_numbers(report):
     assert r["mean"] == pytest.approx(10.5) and math.isnan(r["seed_mean"])
     r = rows[("Swimmer-v5", "ucb-0.1-n5")]
     assert r["mean"] == pytest.approx(41.0) and math.isnan(r["seed_mean"]) and math.isnan(r["diff"])
-    r = rows[("Pendulum-v1", "my-variant")]  # one seed, unknown to the seed report
+    r = rows[("Pendulum-v1", "my-variant")]  # one seed, unknown to the extension study
     assert r["n"] == 1 and r["mean"] == pytest.approx(-150.0)
     assert math.isnan(r["std"]) and math.isnan(r["iqm_lo"]) and math.isnan(r["seed_mean"]) and math.isnan(r["diff"])
-    # the seed report's order of tasks and variants, then the others
+    # the extension study's order of tasks and variants, then the others
     assert [(r["task"], r["variant"]) for r in res["rows"]] == [
         ("HalfCheetah-v5", "vanilla"),
         ("HalfCheetah-v5", "auto-alpha+rnd"),
@@ -242,7 +242,7 @@ def test_final_evals_averages_the_last_k(tmp_path):
         res = build_report(tmp_path / "runs", tmp_path / f"out{k}", final_evals=k, n_bootstrap=100, figures=False)
         r = res["rows"][0]
         assert r["mean"] == pytest.approx(want)
-        # configured for the seed report's budget: its numbers are shown beside the run
+        # configured for the extension study's budget: its numbers are shown beside the run
         assert (r["seed_mean"], r["seed_std"]) == (seed_mean, seed_std) and r["diff"] == pytest.approx(want - seed_mean)
     md = (tmp_path / "out2" / "table1.md").read_text()
     assert "last 2 evaluations" in md and f"| {seed_mean:.1f} ({seed_std:.1f}) | {40 - seed_mean:+.1f} |" in md
@@ -252,7 +252,7 @@ def test_report_names_the_machines_of_the_runs(tmp_path):
     """Wall times compare only on one machine: report.md counts the runs of each recorded CPU (runs written before
     config.json had `machine` count as "not recorded"), and says nothing of machines when none is recorded."""
     for rel, machine in [("a/seed0", {"cpu": "CPU A", "jax_backend": "cpu"}), ("a/seed1", None)]:
-        make_run(tmp_path / "runs", rel, evals_ending(5.0), env="Hopper-v5", machine=machine)
+        make_run(tmp_path / "runs", rel, evals_ending(5.0), env="Hopper-v5", machine=machine, seed=int(rel[-1]))
     build_report(tmp_path / "runs", tmp_path / "out", n_bootstrap=100, figures=False)
     assert (
         "machines (a wall time compares only within one): CPU A (cpu) × 1, not recorded × 1."

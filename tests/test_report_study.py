@@ -1,4 +1,4 @@
-"""The report's study features: the seed's numbers only at its budget, every evaluation as CSV, steps to a
+"""The report's study features: the extension study's numbers only at its budget, every evaluation as CSV, steps to a
 return threshold; the sweep's trial order and progress lines; train's wall.csv."""
 
 import csv
@@ -15,7 +15,7 @@ from test_report import PAPER, make_run, seed_number
 
 
 def _tree(root):
-    # Hopper at the seed report's 1e6 configured steps (incomplete), two seeds; HalfCheetah at 300, SAC and vanilla
+    # Hopper at the extension study's 1e6 configured steps (incomplete), two seeds; HalfCheetah at 300, SAC and vanilla
     steps = PAPER["seed_table1"]["steps"]
     make_run(root, "h/s0", [(100, 500.0), (200, 1200.0), (300, 900.0)], env="Hopper-v5", seed=0, steps=steps)
     make_run(root, "h/s1", [(100, 100.0), (200, 300.0), (300, 400.0)], env="Hopper-v5", seed=1, steps=steps)

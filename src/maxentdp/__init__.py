@@ -6,9 +6,18 @@ line's options, with underscores) and ``policy = maxentdp.load(RUN_DIR)`` loads 
 and ``maxentdp --help`` do not; the host loop itself is :mod:`maxentdp.trainer`.
 """
 
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: F401
+from .config import Config, make_config  # noqa: F401
 
-from .config import Config, make_config  # noqa: E402,F401
+
+def _register_envs() -> None:
+    """Register the package's Gymnasium environments (``maxentdp/MultiGoal-v0``, docs/multigoal.md)."""
+    from .multigoal import register
+
+    register()
+
+
+_register_envs()
 
 
 def train(env=None, **options):

@@ -67,6 +67,17 @@ def check_options(options: dict) -> dict:
     return out
 
 
+def _check_path(name: str, value) -> None:
+    """Refuse a run-directory argument that is not a path (``run_dir=5``) with one paragraph."""
+    import os
+
+    if value is not None and not isinstance(value, (str, os.PathLike)):
+        raise ConfigError(
+            f"Invalid {name}={value!r}: expected the path of a run directory, as a str or pathlib.Path "
+            f"(got {type(value).__name__})."
+        )
+
+
 def _trainer():
     """The module :mod:`maxentdp.trainer`, imported on first use (it imports JAX)."""
     from . import trainer
@@ -93,12 +104,21 @@ def train(
     continues a run (only the options ``--resume`` allows may then be given). The result holds
     ``run_dir`` (pass it to :func:`load`), ``steps`` and ``last_eval_return`` (and, with ``seeds``,
     ``run_dirs`` and ``last_eval_returns``). Bad input raises :class:`maxentdp.errors.UserError` with the
-    command line's message; a SIGINT/SIGTERM writes a checkpoint and raises ``maxentdp.trainer.Interrupted``.
+    command line's message; a SIGINT/SIGTERM/SIGHUP writes a checkpoint, restores the caller's signal
+    handlers and raises ``maxentdp.trainer.Interrupted``, a ``KeyboardInterrupt``.
     """
-    _t = _trainer()
+    for name, v in (("run_dir", run_dir), ("resume", resume)):
+        _check_path(name, v)
+    if not isinstance(overwrite, (bool, np.bool_)):
+        raise ConfigError(f"Invalid overwrite={overwrite!r}: expected True or False.")
+    if seeds is not None:
+        from .rundir import parse_seeds
+
+        parse_seeds(seeds)  # a string such as "0,1" is refused, not read character by character
     if env is not None:
         options["env"] = env
     given = check_options(options)
+    _t = _trainer()
     if resume is not None:
         if run_dir is not None and str(run_dir) != str(resume):
             raise ConfigError("Give the run directory once: train(resume=RUN_DIR) (without run_dir).")
@@ -187,7 +207,22 @@ class Policy:
         import jax
         import jax.numpy as jnp
 
-        x = np.asarray(obs, dtype=np.float32)
+        raw = np.asarray(obs)
+        if raw.dtype.kind not in "biuf":  # complex, strings, objects: not silently cast
+            raise ValueError(
+                f"act() takes real-valued observations; got an array of dtype {raw.dtype}"
+                + (" (the imaginary part would be dropped)" if raw.dtype.kind == "c" else "")
+                + "."
+            )
+        if raw.dtype.kind == "f" and not np.all(np.isfinite(raw)):
+            raise ValueError("act() got a non-finite observation (NaN or inf).")
+        big = float(np.max(np.abs(raw))) if raw.size and raw.dtype.kind != "b" else 0.0
+        if big > float(np.finfo(np.float32).max):
+            raise ValueError(
+                f"act() got an observation value of magnitude {big:.3g}, beyond the float32 range "
+                f"({np.finfo(np.float32).max:.3g}) that the policy computes in."
+            )
+        x = raw.astype(np.float32)
         S = self._agent.obs_dim
         if x.ndim not in (1, 2) or x.shape[-1] != S:
             raise ValueError(
@@ -215,6 +250,13 @@ def load(run_dir, seed: int = 0) -> Policy:
     :class:`~maxentdp.errors.RunDirError` / :class:`~maxentdp.errors.CheckpointError`. ``seed`` fixes the
     randomness of :meth:`Policy.act`.
     """
+    from .config import MAX_SEED
+
+    _check_path("run_dir", run_dir)  # bad arguments are refused before JAX is imported
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"Invalid seed={seed!r}: expected an integer from 0 to {MAX_SEED} (it seeds Policy.act).")
+    seed = int(seed)
+
     import jax
 
     from . import checkpoint as ckpt
@@ -232,7 +274,7 @@ def load(run_dir, seed: int = 0) -> Policy:
             f"{run_dir} holds the seeds {group} of a --seeds run; load one of them, e.g. "
             f"maxentdp.load('{_t.seed_dir(run_dir, group[0])}')."
         )
-    cfg = _t.read_run_config(run_dir)
+    cfg = _t.read_run_config(run_dir, "load")
     validate(cfg)
     cfg = cfg.resolved()
     env = envs.make_env(cfg.env)

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 from flax import serialization
 
-from . import __version__
-from .errors import CheckpointError
+from ._version import __version__
+from .errors import CheckpointError, CheckpointMismatch
 
 FORMAT_VERSION = 1
 PREFIX = "step_"
@@ -113,12 +113,54 @@ def read_meta(path: Path) -> dict:
     return meta
 
 
+def _flat(tree, prefix: str = "") -> dict:
+    """``{"/a/b": leaf}`` of a nested state dict (flax ``to_state_dict`` form)."""
+    if isinstance(tree, dict):
+        out = {}
+        for k, v in tree.items():
+            out.update(_flat(v, f"{prefix}/{k}"))
+        return out
+    return {prefix: tree}
+
+
+def shape_problems(target_state, saved: dict) -> list[str]:
+    """The arrays of a restored state dict ``saved`` whose shape (or presence) differs from ``target_state``'s,
+    e.g. ``"/critic/params/Dense_0/kernel: (2, 3, 32) in the checkpoint, (3, 3, 32) expected"``. Flax restores
+    an array of another shape without a word, so a checkpoint loaded for a different configuration (more
+    critics, wider layers) would otherwise be trained or evaluated as if it fitted."""
+    want, have = _flat(serialization.to_state_dict(target_state)), _flat(saved)
+    out = [f"{k}: missing in the checkpoint" for k in want if k not in have]
+    out += [f"{k}: in the checkpoint, not expected" for k in have if k not in want]
+    out += [
+        f"{k}: {tuple(np.shape(have[k]))} in the checkpoint, {tuple(np.shape(v))} expected"
+        for k, v in want.items()
+        if k in have and np.shape(have[k]) != np.shape(v)
+    ]
+    return out
+
+
 def _load_one(path: Path, target_state, with_host: bool):
     meta = read_meta(path)
     agent_bytes = (path / "agent.msgpack").read_bytes()
     if _sha(agent_bytes) != meta["sha256"]["agent.msgpack"]:
         raise ValueError("agent.msgpack checksum mismatch")
-    state = serialization.from_bytes(target_state, agent_bytes)
+    saved = serialization.msgpack_restore(agent_bytes)
+    # Fields added to the state after a checkpoint was written, unused (None) by its configuration.
+    for name, value in serialization.to_state_dict(target_state).items():
+        if value is None and isinstance(saved, dict):
+            saved.setdefault(name, None)
+    problems = shape_problems(target_state, saved)
+    if problems:  # a sound checkpoint (its checksum holds) of another configuration: no older one is tried
+        raise CheckpointMismatch(
+            f"Checkpoint {path} does not fit the configuration in config.json: its arrays have other shapes "
+            f"({'; '.join(problems[:3])}{'; ...' if len(problems) > 3 else ''}). config.json was edited, or "
+            "another run wrote into this directory. Restore config.json to the configuration the checkpoint "
+            "was written with (its meta.json records it), or start a new run.",
+            path,
+            meta,
+            problems,
+        )
+    state = serialization.from_state_dict(target_state, saved)
     host = {}
     if with_host:
         host_bytes = (path / "host.npz").read_bytes()

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import json
+import re
 import sys
 import textwrap
 import typing
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 from .config import GROUPS, PRESETS, Config, make_config, options
 from .errors import UserError
 
@@ -65,8 +67,37 @@ def resume_help() -> str:
     )
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse without abbreviations (``--step`` is not taken for ``--steps``), whose errors are one
+    paragraph: the problem, the nearest option for an unknown one, and where the options are listed."""
+
+    def __init__(self, *args, **kw):
+        kw.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kw)
+        self.argv: list = []  # set by main(): the command line, to tell which command an unknown option follows
+
+    def _command_parser(self) -> argparse.ArgumentParser:
+        """The parser of the command named on the command line (this one when none is)."""
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                return next((action.choices[a] for a in self.argv if a in action.choices), self)
+        return self
+
+    def error(self, message: str):
+        parser, hint = self._command_parser(), ""
+        unknown = re.match(r"unrecognized arguments: (.*)", message)
+        if unknown:
+            known = [o for o in parser._option_string_actions if o.startswith("--")]
+            for word in unknown.group(1).split():
+                close = difflib.get_close_matches(word.split("=")[0], known, n=1) if word.startswith("-") else []
+                if close:
+                    hint = f" Did you mean {close[0]}?"
+                    break
+        self.exit(2, f"maxentdp: error: {message}.{hint} `{parser.prog} --help` lists the options.\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="maxentdp",
         description="Online maximum-entropy RL with diffusion policies (MaxEntDP) on Gymnasium tasks.",
         epilog="Run `maxentdp COMMAND --help` for the options of a command.",
@@ -170,6 +201,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--cpus-per-trial", type=float, default=1.0, help="ray backend: CPUs each trial reserves")
     sw.add_argument("--gpus-per-trial", type=float, default=0.0, help="ray backend: GPUs each trial reserves")
     sw.add_argument(
+        "--resources-per-trial",
+        default=None,
+        metavar="JSON",
+        help="ray backend: custom resources each trial reserves, e.g. '{\"a100\": 1}' (see docs/cluster.md)",
+    )
+    sw.add_argument(
         "--retries", type=int, default=2, help="retries of a failing trial before it is reported failed (default 2)"
     )
     sw.add_argument(
@@ -216,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser(
         "report",
-        help="Table 1 and Figures 1-3 of the seed report from the runs under a directory",
+        help="Table 1 and Figures 1-3 of the extension study from the runs under a directory",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.dedent("""\
             Collect every run directory under RUNS_DIR (any depth), group the runs by task and variant
@@ -267,11 +304,16 @@ def build_parser() -> argparse.ArgumentParser:
     ce = sub.add_parser("check-env", help="validate an environment before a long run")
     ce.add_argument("env_id", help="a Gymnasium id (use module:Id-v0 to import the module that registers it)")
     ce.add_argument("--steps", type=int, default=200, help="random steps of each test rollout")
+
+    from .report.multigoal import add_parser as add_multigoal_parser
+
+    add_multigoal_parser(sub)
     return p
 
 
 def main(argv=None) -> int:
     parser = build_parser()
+    parser.argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
@@ -295,25 +337,30 @@ def _dispatch(args) -> int:
         if hasattr(args, f.name) and f.name not in _SKIP
     }
     if args.command == "train":
+        from . import rundir
+
+        preset, given = _config_file(args, given)
+        # Everything that can be refused is checked before the trainer (and JAX) is imported: errors in < 1 s.
+        if args.resume is not None:
+            if args.run_dir is not None and args.run_dir != args.resume:
+                raise ConfigError("Give the run directory once: `maxentdp train --resume RUN_DIR` (without --run-dir).")
+            if args.seeds is not None:
+                raise ConfigError(
+                    "--seeds cannot be combined with --resume: a multi-seed directory resumes "
+                    "all its seeds (`maxentdp train --resume RUN_DIR`)."
+                )
+            rundir.precheck_resume(args.resume, given)
+        else:
+            if args.seeds is not None and "seed" in given:
+                raise ConfigError("Give either --seed (one run) or --seeds (several at once), not both.")
+            cfg = make_config(preset, **given)
+            rundir.precheck_new(cfg, args.run_dir, args.overwrite, args.seeds)
         from .trainer import EXIT_INTERRUPTED, Interrupted, resume, train
 
         try:
-            preset, given = _config_file(args, given)
             if args.resume is not None:
-                if args.run_dir is not None and args.run_dir != args.resume:
-                    raise ConfigError(
-                        "Give the run directory once: `maxentdp train --resume RUN_DIR` (without --run-dir)."
-                    )
-                if args.seeds is not None:
-                    raise ConfigError(
-                        "--seeds cannot be combined with --resume: a multi-seed directory resumes "
-                        "all its seeds (`maxentdp train --resume RUN_DIR`)."
-                    )
                 resume(args.resume, overrides=given, progress=not args.no_progress)
             else:
-                if args.seeds is not None and "seed" in given:
-                    raise ConfigError("Give either --seed (one run) or --seeds (several at once), not both.")
-                cfg = make_config(preset, **given)
                 train(
                     cfg, run_dir=args.run_dir, overwrite=args.overwrite, progress=not args.no_progress, seeds=args.seeds
                 )
@@ -329,12 +376,19 @@ def _dispatch(args) -> int:
             return EXIT_INTERRUPTED
         return 0
     if args.command == "eval":
-        from .trainer import evaluate_run
+        from . import rundir
 
         if args.episodes is not None and args.episodes < 1:
             raise ConfigError(f"Invalid --episodes={args.episodes}: evaluate at least one episode.")
         if args.candidates is not None and args.candidates < 1:
             raise ConfigError(f"Invalid --candidates={args.candidates}: use at least 1.")
+        rundir.read_run_config(args.run_dir, "eval")  # a path that is no run: refused before JAX is imported
+        if args.video is not None:
+            from .video import check_output
+
+            check_output(args.video)
+        from .trainer import evaluate_run
+
         r = evaluate_run(args.run_dir, args.episodes, args.candidates, video=args.video)
         if args.json:
             print(json.dumps(r))
@@ -351,6 +405,10 @@ def _dispatch(args) -> int:
         from .report import cli_report
 
         return cli_report(args)
+    if args.command == "multigoal-figure":
+        from .report.multigoal import cli_multigoal_figure
+
+        return cli_multigoal_figure(args)
     if args.command == "check-env":
         from .envs import check_env
 
@@ -400,7 +458,7 @@ def _config_file(args, given: dict) -> tuple[str, dict]:
 
 
 def _sweep(args) -> int:
-    from . import experiments, rundir, sweep
+    from . import experiments, rundir
     from .errors import ConfigError
 
     if args.list:
@@ -419,6 +477,8 @@ def _sweep(args) -> int:
     exp = experiments.load(
         args.experiment, seeds=args.seeds, steps=args.steps, preset=args.preset, only=args.only, order=args.order
     )
+    from . import sweep  # (imports JAX: only once the experiment file is known to be good)
+
     if args.dry_run:
         exp_dir = rundir.experiment_dir(args.runs_dir, exp.name)
         recorded = sweep.recorded_runs(args.skip_recorded)
@@ -447,6 +507,7 @@ def _sweep(args) -> int:
         address=args.address,
         cpus=args.cpus_per_trial,
         gpus=args.gpus_per_trial,
+        resources=args.resources_per_trial,
         vectorize=args.vectorize_seeds,
         heartbeat_s=args.heartbeat,
         skip_recorded=args.skip_recorded,

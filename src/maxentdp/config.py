@@ -22,7 +22,7 @@ from . import paper
 from .errors import ConfigError
 from .policies import POLICIES
 
-# Temperatures found by the MaxEntDP authors (Dong et al. 2025; the seed's "Vanilla" rows;
+# Temperatures found by the MaxEntDP authors (Dong et al. 2025; the extension study's "Vanilla" rows;
 # docs/algorithm.md §7), keyed by the environment name without its version suffix; in data/paper.toml.
 PAPER_TEMPERATURES = paper.temperatures()
 #: Used for any other environment when ``--temperature`` is not given.
@@ -65,6 +65,26 @@ PRESETS = {
     # trained Hopper-v5 policy; the same section times its update against paper's); for 1e5-step
     # MuJoCo runs on a CPU. Warm-up 5k steps (of a 1e5 budget) and evaluation/checkpoints every 5k.
     "lite": dict(
+        start_steps=5_000,
+        qne_candidates=32,
+        logprob_samples=2,
+        logprob_steps=10,
+        logprob_rule="midpoint",
+        eval_every=5_000,
+        checkpoint_every=5_000,
+    ),
+    # CrossQ's critics and optimiser (Bhatt et al. 2024, as Stable-Baselines-Jax ships them: 2 x 1024
+    # batch-renormalised critics, no target networks, learning rates 1e-3, Adam beta1 0.5, policy delay 3)
+    # with lite's estimators, warm-up and evaluation; measured in benchmarks/RESULTS.md ("crossq").
+    "crossq": dict(
+        critic_style="crossq",
+        critic_hidden=(1024, 1024),
+        critic_lr=1e-3,
+        actor_lr=1e-3,
+        alpha_lr=1e-3,
+        critic_beta1=0.5,
+        actor_beta1=0.5,
+        policy_delay=3,
         start_steps=5_000,
         qne_candidates=32,
         logprob_samples=2,
@@ -299,6 +319,18 @@ class Config:
     actor_lr: float = _opt(
         3e-4, "Initial Adam learning rate of the noise network (cosine-decayed).", DIFFUSION, LEARNING_RATE
     )
+    actor_beta1: float = _opt(
+        0.9,
+        "Adam's first-moment decay beta1 of the actor (CrossQ uses 0.5).",
+        DIFFUSION,
+        number(0, 1, hi_open=True, fix="Adam's default is 0.9."),
+    )
+    policy_delay: int = _opt(
+        1,
+        "Critic updates per actor and temperature update (Fujimoto et al. 2018; CrossQ uses 3; 1 = every update).",
+        RUN,
+        POSITIVE,
+    )
     actor_lr_decay_steps: int = _opt(
         2_000_000, "Updates over which the actor learning rate decays to 0 (cosine).", DIFFUSION, POSITIVE
     )
@@ -314,7 +346,10 @@ class Config:
         True, "Subtract alpha*log pi(a'|s') in the critic target (docs/algorithm.md §4).", TEMPERATURE, structural=True
     )
     auto_alpha: bool = _opt(
-        False, "Learn the temperature SAC-style to reach --target-entropy (seed Eq. 8).", TEMPERATURE, structural=True
+        False,
+        "Learn the temperature SAC-style to reach --target-entropy (docs/algorithm.md §7).",
+        TEMPERATURE,
+        structural=True,
     )
     target_entropy: Optional[float] = _opt(
         None,
@@ -346,10 +381,18 @@ class Config:
     )
     logprob_rule: str = _opt(
         "paper",
-        "Quadrature of Eq. 7: 'paper' (each interval at one end, the seed's rule) or "
-        "'midpoint' (midpoints of an even log-SNR grid; far less biased).",
+        "Quadrature of the log-probability estimate: 'paper' (each interval at one end, Dong et al.'s rule) or "
+        "'midpoint' (midpoints of an even log-SNR grid; far less biased); or 'exact' (with --sampler ddim: "
+        "the change of variables through the deterministic sampler, docs/algorithm.md §6b).",
         DIFFUSION,
-        choices=("paper", "midpoint"),
+        choices=("paper", "midpoint", "exact"),
+    )
+    sampler: str = _opt(
+        "ddpm",
+        "Action sampler: 'ddpm' (ancestral with x0 clipping, the paper's) or 'ddim' (deterministic, "
+        "Song, Meng and Ermon 2021; the same noise network and grid).",
+        DIFFUSION,
+        choices=("ddpm", "ddim"),
     )
     actor_hidden: tuple = _opt(
         (256, 256), "Hidden sizes of the noise-prediction MLP.", DIFFUSION, HIDDEN_SIZES, structural=True
@@ -376,6 +419,41 @@ class Config:
         CRITICS,
         POSITIVE,
     )  # at most --critics: RELATIONS
+    critic_style: str = _opt(
+        "standard",
+        "Critics: 'standard' (target networks updated by Polyak averaging, the paper's) or 'crossq' (Bhatt et "
+        "al. 2024: batch renormalisation on the input and after every hidden layer, no target networks, the "
+        "replay and next-state batches through the critics together; docs/algorithm.md §12).",
+        CRITICS,
+        choices=("standard", "crossq"),
+        structural=True,
+    )
+    renorm_momentum: float = _opt(
+        0.99,
+        "Momentum of the running statistics of --critic-style crossq's batch renormalisation.",
+        CRITICS,
+        number(0, 1, hi_open=True, fix="CrossQ uses 0.99."),
+    )
+    renorm_warmup: int = _opt(
+        100_000,
+        "Critic updates of plain batch normalisation before --critic-style crossq renormalises (Ioffe 2017).",
+        CRITICS,
+        integer(0, fix="CrossQ uses 100000."),
+    )
+    weights_critic: str = _opt(
+        "online",
+        "With --critic-style crossq (no target network), the critic of QNE's weights and of best-of-C "
+        "evaluation: 'online' (the trained critic, inference mode) or 'polyak' (a copy averaged at rate --tau).",
+        CRITICS,
+        choices=("online", "polyak"),
+        structural=True,
+    )
+    critic_beta1: float = _opt(
+        0.9,
+        "Adam's first-moment decay beta1 of the critics (CrossQ uses 0.5).",
+        CRITICS,
+        number(0, 1, hi_open=True, fix="Adam's default is 0.9."),
+    )
     # --- RND ------------------------------------------------------------------------------------
     rnd: bool = _opt(
         False, "Add a Random Network Distillation intrinsic reward (Burda et al. 2018).", RND, structural=True
@@ -428,8 +506,8 @@ class Config:
     preset: str = _opt(
         "paper",
         "Preset the other values start from: 'paper' (the paper exactly), 'lite' (the "
-        "paper's algorithm and networks with cheaper estimators, for MuJoCo on a CPU) or "
-        "'fast' (tiny, for toy tasks and tests).",
+        "paper's algorithm and networks with cheaper estimators, for MuJoCo on a CPU), 'crossq' (lite "
+        "with CrossQ's critics and optimiser, Bhatt et al. 2024) or 'fast' (tiny, for toy tasks and tests).",
         RUN,
         choices=tuple(PRESETS),
     )
@@ -543,6 +621,13 @@ RELATIONS = (
         lambda c: c.buffer_size is not None and (not isinstance(c.buffer_size, int) or c.buffer_size < c.batch_size),
         "it must be an integer of at least --batch-size",
         "Pass a larger capacity.",
+    ),
+    Relation(
+        "logprob_rule",
+        "'exact' needs --sampler ddim",
+        lambda c: c.logprob_rule == "exact" and c.sampler != "ddim",
+        "the exact density is the deterministic DDIM sampler's, and --sampler is {sampler}",
+        "Add --sampler ddim, or pick --logprob-rule midpoint.",
     ),
     Relation(
         "critic_subset",

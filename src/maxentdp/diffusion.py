@@ -65,20 +65,64 @@ def ddpm_sample(eps_fn, key, shape, T: int):
     return jnp.clip(x, -1.0, 1.0)
 
 
+def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
+    """Deterministic DDIM sampling and the exact log-density of its output (docs/algorithm.md §6b).
+
+    DDIM with eta = 0 (Song, Meng and Ermon 2021, Eq. 12) on the sampler grid of :func:`ddpm_sample`:
+    from x_T ~ N(0, I), step i maps x to ``sqrt(ab_prev) x0_hat + sqrt(1 - ab_prev) eps(x, i)`` with
+    ``x0_hat = (x - sqrt(1 - ab) eps(x, i)) / sqrt(ab)`` (no clipping inside, so the map is smooth). The
+    output's density follows from the change of variables through the T steps (Chen et al. 2018;
+    Song et al. 2021 use its continuous limit for the probability-flow ODE):
+
+        log pi(a) = log N(x_T; 0, I) - sum_i log |det d x_{i-1} / d x_i|,
+
+    each Jacobian d x d from d forward-mode products of the step (d <= 17 for MuJoCo). Exact for the
+    sampler's own samples, whatever the noise network; the returned actions are clipped to [-1, 1] and
+    the density is that of the unclipped output (the fraction clipped is the third result).
+    ``eps_fn(x, i)`` as in :func:`ddpm_sample`; shape ``(..., d)`` -> (a, log pi (...), clipped (...)).
+    ``with_logp=False`` skips the Jacobians (log pi is then None).
+    """
+    ab_prev, ab = sampler_grid(T)
+    d = shape[-1]
+    x = rng.normal(key, shape)
+    logp = jnp.sum(-0.5 * x * x, axis=-1) - 0.5 * d * math.log(2 * math.pi)
+    basis = jnp.eye(d, dtype=x.dtype)
+
+    def step(carry, i):
+        x, logp = carry
+        a, ap = ab[i], ab_prev[i]
+
+        def f(x):
+            eps = eps_fn(x, i)
+            return jnp.sqrt(ap) * (x - jnp.sqrt(1 - a) * eps) / jnp.sqrt(a) + jnp.sqrt(1 - ap) * eps
+
+        y = f(x)
+        if not with_logp:
+            return (y, logp), None
+        # column k of every row's Jacobian: the step's directional derivative along e_k (rows are independent)
+        cols = jax.vmap(lambda v: jax.jvp(f, (x,), (jnp.broadcast_to(v, x.shape),))[1])(basis)  # (d, ..., d)
+        jac = jnp.moveaxis(cols, 0, -1)  # (..., d_out, d_in)
+        return (y, logp - jnp.linalg.slogdet(jac)[1]), None
+
+    (x, logp), _ = jax.lax.scan(step, (x, logp), jnp.arange(T - 1, -1, -1))
+    clipped = jnp.any(jnp.abs(x) > 1.0, axis=-1)
+    return jnp.clip(x, -1.0, 1.0), (logp if with_logp else None), clipped
+
+
 def sampler_logsnr(T: int):
     """log-SNR at which :func:`ddpm_sample` evaluates step i (the ``alpha_bar`` end of the step)."""
     return logsnr_from_alpha_bar(sampler_grid(T)[1])
 
 
 # --------------------------------------------------------------------------------------------
-# Log-probability estimate (seed Eq. 7)
+# Log-probability estimate (Dong et al. 2025; docs/algorithm.md §6)
 # --------------------------------------------------------------------------------------------
 
 
 def logprob_grid(T: int, rule: str = "paper"):
     """Evaluation points ``alpha_bar_i`` and quadrature weights ``w_i`` of the Eq. 7 sum.
 
-    ``paper``: the seed's rule, step i of the sampler grid evaluated at its ``alpha_bar`` end with
+    ``paper``: Dong et al.'s rule, step i of the sampler grid evaluated at its ``alpha_bar`` end with
     ``w_i = (ab_prev - ab) / (2 ab (1 - ab))`` (the log-SNR width of the step over 2, to first order).
     ``midpoint``: the same end points, an even log-SNR grid, each interval evaluated at its
     midpoint and weighted by half its log-SNR width (the integrand of Eq. 6 per unit log-SNR is
@@ -103,7 +147,7 @@ def clipped_eps(a_t, eps_hat, ab):
 
 
 def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: bool = False):
-    """Estimate log pi(a|s) by seed Eq. 7 (Dong et al. 2025; docs/algorithm.md §6).
+    """Estimate log pi(a|s) by MaxEntDP's estimate (Dong et al. 2025; docs/algorithm.md §6).
 
     ``a`` is ``(..., d)``. The estimate is a sum over the T grid steps of ``logprob_grid``; step i
     draws its N noises ``eps ~ N(0, I)`` of shape ``(..., N, d)`` from ``fold_in(key, i)`` and calls
@@ -163,7 +207,7 @@ def qne_candidates(key, a_t, ab, K: int):
 
 
 def qne_target(q_values, eps_k, alpha):
-    """Steps 3-4 of QNE (seed Eq. 4): eps* = -sum_k softmax_k(Q_k / alpha) eps^k.
+    """Steps 3-4 of QNE (Dong et al. 2025; docs/algorithm.md §5): eps* = -sum_k softmax_k(Q_k / alpha) eps^k.
 
     q_values (..., K), eps_k (..., K, d) -> eps* (..., d), weights (..., K).
     """

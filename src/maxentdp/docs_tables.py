@@ -1,8 +1,8 @@
-"""The README's generated tables: the configuration options, from :class:`maxentdp.config.Config` (what each
-option declares: group, default, accepted values, resume-safety, help) and the presets, and the ``metrics.csv``
-columns, from the update itself (``Learner.metric_names``, read with ``jax.eval_shape``) and the trainer (also in
-docs/metrics.md). ``tests/test_docs.py`` fails when a copy is stale; ``python -m maxentdp.docs_tables`` prints the
-options table and ``--write`` rewrites every copy."""
+"""The documentation's generated tables: the configuration options (docs/configuration.md), from
+:class:`maxentdp.config.Config` (what each option declares: group, default, accepted values, resume-safety, help)
+and the presets, and the ``metrics.csv`` columns (docs/metrics.md), from the update itself
+(``Learner.metric_names``, read with ``jax.eval_shape``) and the trainer. ``tests/test_docs.py`` fails when a copy
+is stale; ``python -m maxentdp.docs_tables`` prints the options table and ``--write`` rewrites every copy."""
 
 from __future__ import annotations
 
@@ -75,7 +75,8 @@ METRIC_MEANINGS = {
     "train/q_mean": "mean online Q over the ensemble and batch",
     "train/target_mean": "mean critic target `y = r + γ·mask·(min Q̄(s',a') − α log π(a'|s'))` "
     "(including any RND bonus in `r`)",
-    "train/logp_next": "mean estimated log π(a'|s') of the next actions (seed Eq. 7; exact for `--algo sac`); "
+    "train/logp_next": "mean estimated log π(a'|s') of the next actions (Dong et al. 2025, "
+    "[algorithm §6]({alg}#6-the-log-probability-estimate-and-its-two-quadrature-rules); exact for `--algo sac`); "
     "0 when neither the entropy backup nor autotuning needs it",
     "train/entropy": "`−train/logp_next`: the policy-entropy estimate on replayed next states (for a diffusion "
     "policy it overstates the entropy of the sampled actions: by 1–4 nats on trained MuJoCo policies whose QNE "
@@ -84,16 +85,18 @@ METRIC_MEANINGS = {
     "candidate takes all); 0 for `--algo sac`",
     "temperature/alpha": "temperature α used by this update (fixed unless `--auto-alpha`)",
     "temperature/alpha_ratio": "α divided by the MaxEntDP authors' temperature for this environment (the "
-    "seed's Figure 3, left); for other environments, by the initial α",
-    "temperature/alpha_loss": "`−α·(mean log π + H_target)` (seed Eq. 8)",
+    "extension study's Figure 3, left); for other environments, by the initial α",
+    "temperature/alpha_loss": "`−α·(mean log π + H_target)` (Haarnoja et al. 2018b; "
+    "[algorithm §7]({alg}#7-temperature-autotuning))",
     "explore/rnd_bonus": "mean RND bonus added to the reward: `--rnd-coef` × normalised prediction error (the "
-    "seed's Figure 3, right)",
+    "extension study's Figure 3, right)",
     "explore/rnd_bonus_raw": "mean unnormalised prediction error `‖f̂(x) − f(x)‖²`",
     "explore/rnd_loss": "the predictor's training loss (the same error, before its update)",
     "train/episode_return": "return of the last finished exploration episode",
     "train/episode_length": "its length",
     "train/episodes": "exploration episodes finished so far",
-    "explore/ucb_bonus": "mean over the log window of λ·σ of the chosen exploration action (the seed's Figure 2)",
+    "explore/ucb_bonus": "mean over the log window of λ·σ of the chosen exploration action (the extension study's "
+    "Figure 2)",
     "explore/q_std": "mean over the log window of the ensemble's standard deviation over the UCB candidates",
     "eval/return_mean": "mean return of `--eval-episodes` evaluation episodes (best-of-`--eval-candidates` "
     "actions by min target Q)",
@@ -162,8 +165,7 @@ def metrics_section(algorithm_link: str = "docs/algorithm.md") -> str:
 
 #: Each generated section: (file relative to the repository root, begin marker, end marker, generator).
 GENERATED = (
-    ("README.md", BEGIN, END, section),
-    ("README.md", METRICS_BEGIN, METRICS_END, metrics_section),
+    ("docs/configuration.md", BEGIN, END, section),
     ("docs/metrics.md", METRICS_BEGIN, METRICS_END, lambda: metrics_section("algorithm.md")),
 )
 

@@ -23,6 +23,15 @@ class CheckpointError(UserError):
     """A checkpoint that cannot be read or written."""
 
 
+class CheckpointMismatch(CheckpointError):
+    """A valid checkpoint whose arrays do not fit the configuration it is loaded for (``problems``: the
+    arrays named, with both shapes); ``meta`` is the checkpoint's meta.json."""
+
+    def __init__(self, message: str, path=None, meta: dict | None = None, problems: list | None = None):
+        super().__init__(message)
+        self.path, self.meta, self.problems = path, meta or {}, problems or []
+
+
 class RenderError(UserError):
     """Off-screen rendering (videos) is not possible on this machine."""
 

@@ -134,7 +134,11 @@ def load(
     grid = data.get("grid", [])
     if not isinstance(grid, list) or not grid:
         _fail(path, "it has no [[grid]] block (envs = [...], variants = [...]).")
-    seeds = list(data.get("seeds", [0])) if seeds is None else list(seeds)
+    if seeds is None:
+        seeds = data.get("seeds", [0])
+        if not isinstance(seeds, list):
+            _fail(path, f"seeds must be a list of distinct non-negative integers such as [0, 1, 2], not {seeds!r}.")
+    seeds = list(seeds)
     if not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) or len(set(seeds)) != len(seeds):
         _fail(path, f"seeds must be distinct non-negative integers, got {seeds!r}.")
     preset = preset or data.get("preset", "paper")
@@ -143,6 +147,13 @@ def load(
     for i, block in enumerate(grid):
         if not isinstance(block, dict) or set(block) - {"envs", "variants"} or not block.get("envs"):
             _fail(path, f"[[grid]] block {i + 1} needs envs = [...] and optionally variants = [...] (nothing else).")
+        for key in ("envs", "variants"):
+            if key in block and not isinstance(block[key], list):
+                _fail(
+                    path,
+                    f"[[grid]] block {i + 1}: {key} must be a list of strings, such as {key} = "
+                    f"[{json.dumps(str(block[key]))}], not the {type(block[key]).__name__} {block[key]!r}.",
+                )
         for e in block["envs"]:
             if not isinstance(e, str) or rundir.env_dirname(e) in ("", ".", ".."):
                 _fail(

@@ -98,6 +98,9 @@ class AgentState:
     rnd: Optional[RNDState]
     key: jax.Array
     step: jax.Array  # number of updates done
+    # The actor's and temperature's metrics of the last update that trained them: only under
+    # --policy-delay > 1, where an update may skip them (None otherwise; checkpoints without it load).
+    actor_metrics: Optional[Any] = None
 
 
 def policy_class(algo: str) -> type:
@@ -138,8 +141,9 @@ class Learner:
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         c = self.cfg
         self.policy = policy_class(c.algo)(c, self.obs_dim, self.act_dim, layout)
-        self.actor_tx = optax.adam(optax.cosine_decay_schedule(c.actor_lr, c.actor_lr_decay_steps))
-        self.critic_tx = optax.adam(c.critic_lr)
+        self.actor_tx = optax.adam(optax.cosine_decay_schedule(c.actor_lr, c.actor_lr_decay_steps), b1=c.actor_beta1)
+        self.critic_tx = optax.adam(c.critic_lr, b1=c.critic_beta1)
+        self.crossq = c.critic_style == "crossq"
         self.alpha_tx = optax.adam(c.alpha_lr)
         self.rnd_tx = optax.adam(c.rnd_lr)
         self.target_entropy = float(-act_dim if c.target_entropy is None else c.target_entropy)
@@ -200,7 +204,10 @@ class Learner:
         c = self.cfg
         ka, kc, kr, kt, key = jax.random.split(key, 5)
         actor = self.policy.init(ka)
-        critic = nets.critic_init(kc, c.critics, self.obs_dim, self.act_dim, c.critic_hidden)
+        if self.crossq:
+            critic = nets.norm_critic_init(kc, c.critics, self.obs_dim, self.act_dim, c.critic_hidden)
+        else:
+            critic = nets.critic_init(kc, c.critics, self.obs_dim, self.act_dim, c.critic_hidden)
         log_alpha = jnp.asarray(math.log(c.temperature), jnp.float32)
         rnd = None
         if c.rnd:
@@ -212,18 +219,33 @@ class Learner:
                 RMS.create((self.obs_dim,)),
                 RMS.create(),
             )
-        return AgentState(
+        state = AgentState(
             actor=actor,
             actor_opt=self.actor_tx.init(actor),
             critic=critic,
-            critic_opt=self.critic_tx.init(critic),
+            critic_opt=self.critic_tx.init(critic.params if self.crossq else critic),
             critic_target=critic,
             log_alpha=log_alpha,
             alpha_opt=self.alpha_tx.init(log_alpha),
             rnd=rnd,
             key=key,
             step=jnp.zeros((), jnp.int32),
+            actor_metrics=None,
         )
+        if c.policy_delay > 1:
+            # Zeros shaped as the actor's and temperature's metrics, read off the actor step on abstract inputs.
+            B, f32 = c.batch_size, jnp.float32
+            shapes = jax.eval_shape(
+                lambda s, o, a, lp: self._actor_step(
+                    s, s.critic, s.critic_target, o, a, jnp.exp(s.log_alpha), lp, (key, key, key)
+                )[-1],
+                state,
+                jax.ShapeDtypeStruct((B, self.obs_dim), f32),
+                jax.ShapeDtypeStruct((B, self.act_dim), f32),
+                jax.ShapeDtypeStruct((B,), f32),
+            )
+            state = state.replace(actor_metrics=jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
+        return state
 
     def q_reduce(self, qs, key):
         """The ensemble rule of the critic target: min over a random subset of ``critic_subset`` critics."""
@@ -280,32 +302,77 @@ class Learner:
         else:
             a_next = pi.sample(st.actor, nobs, k_next)
             logp = jnp.zeros(nobs.shape[:-1])
-        q_next = self.q_reduce(nets.critic_apply_factored(st.critic_target, nobs, a_next, self.loop_critics), k_sub)
-        y = jax.lax.stop_gradient(soft_target(rew, batch["terminated"], q_next, logp, alpha, c.gamma, c.entropy_backup))
 
-        def critic_loss(p):
-            q = nets.critic_apply_factored(p, obs, act, self.loop_critics)  # (E, B)
-            return jnp.sum(jnp.mean((q - y) ** 2, axis=-1)), q
+        def target_of(q_next):
+            return jax.lax.stop_gradient(
+                soft_target(rew, batch["terminated"], q_next, logp, alpha, c.gamma, c.entropy_backup)
+            )
 
-        (closs, q), cgrad = jax.value_and_grad(critic_loss, has_aux=True)(st.critic)
-        cupd, critic_opt = self.critic_tx.update(cgrad, st.critic_opt, st.critic)
-        critic = optax.apply_updates(st.critic, cupd)
+        if self.crossq:
+            # CrossQ (Bhatt et al. 2024): no target network; (s, a) and (s', a') go through the critics in
+            # one batch, so that batch renormalisation sees their mixture, and Q(s', a') is held constant.
+            B = obs.shape[0]
 
-        # --- actor: the policy's loss against the critics before this update ------------------------
-        actor_loss, policy_m = pi.actor_loss(st.critic, st.critic_target, obs, act, alpha, (k_noise, k_cand, k_sub2))
-        aloss, agrad = jax.value_and_grad(actor_loss)(st.actor)
-        aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor)
-        actor = optax.apply_updates(st.actor, aupd)
+            def critic_loss(p):
+                qq, stats = nets.norm_critic_train(
+                    st.critic,
+                    p,
+                    jnp.concatenate([obs, nobs]),
+                    jnp.concatenate([act, a_next]),
+                    c.renorm_momentum,
+                    c.renorm_warmup,
+                    self.loop_critics,
+                )
+                q, y = qq[:, :B], target_of(self.q_reduce(jax.lax.stop_gradient(qq[:, B:]), k_sub))
+                return jnp.sum(jnp.mean((q - y) ** 2, axis=-1)), (q, y, stats)
 
-        # --- temperature: descend -alpha (log pi + H_target), reusing log pi(a'|s') ----------------
-        log_alpha, alpha_opt, alpha_m = st.log_alpha, st.alpha_opt, {}
-        if c.auto_alpha:
-            al, ag = jax.value_and_grad(alpha_loss)(st.log_alpha, logp, self.target_entropy)
-            aup, alpha_opt = self.alpha_tx.update(ag, st.alpha_opt, st.log_alpha)
-            log_alpha = optax.apply_updates(st.log_alpha, aup)
-            alpha_m = {"temperature/alpha_loss": al}
+            (closs, (q, y, stats)), cgrad = jax.value_and_grad(critic_loss, has_aux=True)(st.critic.params)
+            cupd, critic_opt = self.critic_tx.update(cgrad, st.critic_opt, st.critic.params)
+            critic = nets.NormCritic(optax.apply_updates(st.critic.params, cupd), stats, st.critic.steps + 1)
+            if c.weights_critic == "polyak":
+                target = optax.incremental_update(critic, st.critic_target, c.tau).replace(steps=critic.steps)
+            else:
+                target = critic
+            # The actor learns against the updated critics (inference mode), as in CrossQ.
+            actor_critic, weights_critic = critic, target
+        else:
+            q_next = self.q_reduce(nets.critic_apply_factored(st.critic_target, nobs, a_next, self.loop_critics), k_sub)
+            y = target_of(q_next)
 
-        target = optax.incremental_update(critic, st.critic_target, c.tau)
+            def critic_loss(p):
+                q = nets.critic_apply_factored(p, obs, act, self.loop_critics)  # (E, B)
+                return jnp.sum(jnp.mean((q - y) ** 2, axis=-1)), q
+
+            (closs, q), cgrad = jax.value_and_grad(critic_loss, has_aux=True)(st.critic)
+            cupd, critic_opt = self.critic_tx.update(cgrad, st.critic_opt, st.critic)
+            critic = optax.apply_updates(st.critic, cupd)
+            target = None  # Polyak-averaged below, after the actor (the order the records were made in)
+            # The actor learns against the critics before this update.
+            actor_critic, weights_critic = st.critic, st.critic_target
+
+        # --- actor and temperature: every update, or every --policy-delay-th (Fujimoto et al. 2018) ------
+        keys = (k_noise, k_cand, k_sub2)
+        if c.policy_delay > 1:
+
+            def train_actor(_):
+                return self._actor_step(st, actor_critic, weights_critic, obs, act, alpha, logp, keys)
+
+            def hold(_):
+                return st.actor, st.actor_opt, st.log_alpha, st.alpha_opt, st.actor_metrics
+
+            actor, actor_opt, log_alpha, alpha_opt, am = jax.lax.cond(
+                st.step % c.policy_delay == 0, train_actor, hold, None
+            )
+        else:
+            actor, actor_opt, log_alpha, alpha_opt, am = self._actor_step(
+                st, actor_critic, weights_critic, obs, act, alpha, logp, keys
+            )
+        if target is None:
+            target = optax.incremental_update(critic, st.critic_target, c.tau)
+        held, am = am, dict(am)
+        aloss, alpha_m = am.pop("train/actor_loss"), {}
+        if "temperature/alpha_loss" in am:
+            alpha_m = {"temperature/alpha_loss": am.pop("temperature/alpha_loss")}
 
         m = OrderedDict(
             {
@@ -315,7 +382,7 @@ class Learner:
                 "train/target_mean": y.mean(),
                 "train/logp_next": logp.mean(),
                 "train/entropy": -logp.mean(),
-                **policy_m,
+                **am,
                 "temperature/alpha": alpha,
                 "temperature/alpha_ratio": alpha / self.alpha_ref,
                 **alpha_m,
@@ -333,10 +400,28 @@ class Learner:
             rnd=rnd,
             key=key,
             step=st.step + 1,
+            actor_metrics=None if c.policy_delay == 1 else held,
         )
         # One flag for the host: every loss and every new parameter finite (checked after each update).
         m["ok"] = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in m.values()])) & self._all_finite(new)
         return new, m
+
+    def _actor_step(self, st: AgentState, critic, weights_critic, obs, act, alpha, logp, keys):
+        """One step of the actor (the policy's loss against ``critic``, QNE's weights from ``weights_critic``)
+        and of the temperature (descend -alpha (log pi + H_target), reusing log pi(a'|s') of the critic
+        target). Returns the new actor, its optimiser state, log alpha, its optimiser state and the metrics."""
+        c, pi = self.cfg, self.policy
+        actor_loss, policy_m = pi.actor_loss(critic, weights_critic, obs, act, alpha, keys)
+        aloss, agrad = jax.value_and_grad(actor_loss)(st.actor)
+        aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor)
+        actor = optax.apply_updates(st.actor, aupd)
+        log_alpha, alpha_opt, m = st.log_alpha, st.alpha_opt, {"train/actor_loss": aloss, **policy_m}
+        if c.auto_alpha:
+            al, ag = jax.value_and_grad(alpha_loss)(st.log_alpha, logp, self.target_entropy)
+            aup, alpha_opt = self.alpha_tx.update(ag, st.alpha_opt, st.log_alpha)
+            log_alpha = optax.apply_updates(st.log_alpha, aup)
+            m["temperature/alpha_loss"] = al
+        return actor, actor_opt, log_alpha, alpha_opt, m
 
     @staticmethod
     def _all_finite(tree):

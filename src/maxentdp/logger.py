@@ -5,7 +5,10 @@ from __future__ import annotations
 import csv
 import math
 import os
+import warnings
 from pathlib import Path
+
+from .errors import RunDirError
 
 EVAL_COLUMNS = ["eval/return_mean", "eval/return_std", "eval/length_mean"]
 
@@ -33,7 +36,12 @@ class MetricsLogger:
             self.tb = SummaryWriter(logdir=str(Path(run_dir) / "tb"), flush_secs=30, **kw)
 
     def _truncate(self, step: int) -> None:
-        """Keep the header and complete rows with step <= ``step`` (drops torn lines), atomically."""
+        """Keep the header and complete rows with step <= ``step`` (drops torn lines), atomically.
+
+        A header other than this run's columns (torn by a crash or a cut, or of another version) is never
+        appended to: the file is rebuilt under this run's header, each kept row's cells moved to their
+        columns by name, and a warning says so. A file whose columns this run does not write (and cannot
+        rebuild without losing them) is refused (:class:`~maxentdp.errors.RunDirError`)."""
         with open(self.path, newline="") as f:
             rows = list(csv.reader(f))
         if not rows:
@@ -46,6 +54,25 @@ class MetricsLogger:
                         keep.append(r)
                 except ValueError:
                     pass
+        if header != self.columns:
+            foreign = [c for c in header if c not in self.columns]
+            if foreign and keep:
+                raise RunDirError(
+                    f"{self.path}'s header names columns this run does not write ({', '.join(foreign[:3])}), so "
+                    "rows appended under it would be misread. Move the file aside (the resumed run then "
+                    "starts a new metrics.csv at the checkpoint's step), or restore the file the run wrote."
+                )
+            at = {c: i for i, c in enumerate(header)}
+            keep = [[r[at[c]] if c in at else "" for c in self.columns] for r in keep]
+            warnings.warn(
+                f"{self.path}'s header did not match this run's columns ({len(header)} fields where the run "
+                f"writes {len(self.columns)}: torn by a crash or a cut, or written by another version); the file "
+                f"was rebuilt under the run's header with its {len(keep)} complete rows up to step {step}"
+                + (", and the rows of the steps before are lost" if not keep and step > 0 else "")
+                + ".",
+                stacklevel=3,
+            )
+            header = self.columns
         tmp = self.path.with_suffix(".csv.tmp")
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)

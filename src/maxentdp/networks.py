@@ -18,7 +18,9 @@ from __future__ import annotations
 import contextlib
 import contextvars
 from collections.abc import Sequence
+from typing import Any
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -201,7 +203,13 @@ def critic_init(key, n: int, obs_dim: int, act_dim: int, hidden=(256, 256)) -> l
 
 
 def critic_apply(params: list, obs, act):
-    """Reference Q_j(s, a) for every member: (..., S), (..., d) -> (E, ...)."""
+    """Reference Q_j(s, a) for every member: (..., S), (..., d) -> (E, ...).
+
+    Every critic function here also takes a :class:`NormCritic` (CrossQ's critics), which it applies in
+    inference mode (running statistics); the choice is made at trace time from the parameters' type.
+    """
+    if isinstance(params, NormCritic):
+        return _norm_critic_apply(params, obs, act)
 
     def one(p):
         shape = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
@@ -215,6 +223,8 @@ def critic_apply(params: list, obs, act):
 
 def critic_obs_features(params: list, obs):
     """Observation part of every member's first layer plus bias: (..., S) -> (E, ..., H)."""
+    if isinstance(params, NormCritic):
+        return _norm_critic_obs_features(params, obs)
     s = obs.shape[-1]
     return jax.vmap(lambda p: matmul(obs, p[0]["kernel"][:s]) + p[0]["bias"])(params)
 
@@ -227,6 +237,8 @@ def critic_head(params: list, h0, act, loop: bool = False):
     products are faster than its batched one (measured for QNE's candidates in ``benchmarks/RESULTS.md``),
     so the agent loops there.
     """
+    if isinstance(params, NormCritic):
+        return _norm_critic_head(params, h0, act, loop)
 
     def one(p, h):
         d = act.shape[-1]
@@ -267,3 +279,150 @@ def rnd_init(key, obs_dim: int, hidden, embed: int) -> list:
 
 def rnd_apply(params: list, obs):
     return mlp_apply(params, obs, jax.nn.relu)
+
+
+# --------------------------------------------------------------------------------------------
+# Critic ensemble with batch renormalisation (CrossQ)
+# --------------------------------------------------------------------------------------------
+
+#: Batch renormalisation's constants (Ioffe 2017): variance offset and the clips of r and d.
+RENORM_EPS, RENORM_R_MAX, RENORM_D_MAX = 1e-3, 3.0, 5.0
+
+
+@flax.struct.dataclass
+class NormCritic:
+    """A critic ensemble with batch renormalisation (Ioffe 2017) on its input and after every hidden
+    activation, as in CrossQ (Bhatt et al. 2024; docs/algorithm.md §12). Every leaf has the leading
+    ensemble axis E.
+
+    ``params`` (trained): ``{"layers": [dense, ...], "norms": [{"scale", "bias"}, ...]}`` with one norm
+    for the input ``concat[s, a]`` and one per hidden layer. ``stats`` (not trained): the running
+    ``{"mean", "var"}`` of every norm's input. ``steps`` (E,): training batches the statistics have seen.
+    """
+
+    params: Any
+    stats: Any
+    steps: jax.Array
+
+
+def norm_critic_init(key, n: int, obs_dim: int, act_dim: int, hidden=(1024, 1024)) -> NormCritic:
+    sizes = (obs_dim + act_dim, *hidden)
+
+    def one(k):
+        return {
+            "layers": mlp_init(k, (*sizes, 1)),
+            "norms": [{"scale": jnp.ones((m,), jnp.float32), "bias": jnp.zeros((m,), jnp.float32)} for m in sizes],
+        }
+
+    stats = [{"mean": jnp.zeros((n, m), jnp.float32), "var": jnp.ones((n, m), jnp.float32)} for m in sizes]
+    return NormCritic(jax.vmap(one)(jax.random.split(key, n)), stats, jnp.zeros((n,), jnp.int32))
+
+
+def renorm_inference(norm: dict, stats: dict, x):
+    """A batch-renormalisation layer in inference mode: ``(x - mu) / sqrt(var + eps) * scale + bias`` with the
+    running statistics, a fixed per-feature affine map (so it factors like the first layer)."""
+    return (x - stats["mean"]) * (norm["scale"] * jax.lax.rsqrt(stats["var"] + RENORM_EPS)) + norm["bias"]
+
+
+def renorm_train(norm: dict, stats: dict, steps, x, momentum: float, warmup: int):
+    """A batch-renormalisation layer in training mode (Ioffe 2017, Algorithm 1) on a batch x (N, m).
+
+    With the batch's mean mu_B and variance var_B (biased) and the running mu, var:
+    ``r = clip(sigma_B / sigma, 1/3, 3)`` and ``d = clip((mu_B - mu) / sigma, -5, 5)``, both held constant
+    in the gradient, and ``x_hat = (x - mu_B) / sigma_B * r + d`` (sigma = sqrt(var + eps)). Before ``warmup``
+    training batches ``r = 1, d = 0``: plain batch normalisation (Ioffe and Szegedy 2015). Returns
+    ``scale * x_hat + bias`` and the running statistics moved toward the batch's by ``1 - momentum``.
+    """
+    mu_b = x.mean(axis=0)
+    var_b = jnp.maximum((x * x).mean(axis=0) - mu_b * mu_b, 0.0)
+    sigma_b = jnp.sqrt(var_b + RENORM_EPS)
+    sigma = jnp.sqrt(stats["var"] + RENORM_EPS)
+    r = jax.lax.stop_gradient(jnp.clip(sigma_b / sigma, 1.0 / RENORM_R_MAX, RENORM_R_MAX))
+    d = jax.lax.stop_gradient(jnp.clip((mu_b - stats["mean"]) / sigma, -RENORM_D_MAX, RENORM_D_MAX))
+    warm = steps >= warmup
+    x_hat = (x - mu_b) / sigma_b * jnp.where(warm, r, 1.0) + jnp.where(warm, d, 0.0)
+    new = {
+        "mean": momentum * stats["mean"] + (1.0 - momentum) * jax.lax.stop_gradient(mu_b),
+        "var": momentum * stats["var"] + (1.0 - momentum) * jax.lax.stop_gradient(var_b),
+    }
+    return norm["scale"] * x_hat + norm["bias"], new
+
+
+def _members(tree, j):
+    return jax.tree_util.tree_map(lambda x: x[j], tree)
+
+
+def _map_members(one, n: int, loop: bool, *trees):
+    """``one`` applied to every member's slice of ``trees`` (leading axis E): vmapped, or one after the other."""
+    if not loop:
+        return jax.vmap(one)(*trees)
+    outs = [one(*(_members(t, j) for t in trees)) for j in range(n)]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
+
+
+def norm_critic_train(critic: NormCritic, params, obs, act, momentum: float, warmup: int, loop: bool = False):
+    """Q_j(s, a) of every member in training mode on one batch (N, S), (N, d) -> (E, N), and the new
+    running statistics. CrossQ passes ``concat`` of the replay batch and the next states with their
+    policy actions, so that both are normalised with the statistics of their mixture."""
+
+    def one(p, s, n):
+        x, new = concat_sa(obs, act), []
+        for i, layer in enumerate(p["layers"]):
+            if i < len(p["norms"]):
+                x, st = renorm_train(p["norms"][i], s[i], n, x, momentum, warmup)
+                new.append(st)
+            x = matmul(x, layer["kernel"]) + layer["bias"]
+            if i < len(p["layers"]) - 1:
+                x = jax.nn.relu(x)
+        return x[..., 0], new
+
+    q, stats = _map_members(one, critic.steps.shape[0], loop, params, critic.stats, critic.steps)
+    return q, stats
+
+
+def concat_sa(obs, act):
+    shape = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
+    return jnp.concatenate(
+        [jnp.broadcast_to(obs, shape + obs.shape[-1:]), jnp.broadcast_to(act, shape + act.shape[-1:])], axis=-1
+    )
+
+
+def _norm_critic_apply(critic: NormCritic, obs, act):
+    """Reference Q_j(s, a) in inference mode: (..., S), (..., d) -> (E, ...)."""
+
+    def one(p, s):
+        x = concat_sa(obs, act)
+        for i, layer in enumerate(p["layers"]):
+            x = matmul(renorm_inference(p["norms"][i], s[i], x), layer["kernel"]) + layer["bias"]
+            if i < len(p["layers"]) - 1:
+                x = jax.nn.relu(x)
+        return x[..., 0]
+
+    return jax.vmap(one)(critic.params, critic.stats)
+
+
+def _norm_critic_obs_features(critic: NormCritic, obs):
+    s = obs.shape[-1]
+
+    def one(p, st):
+        n0 = jax.tree_util.tree_map(lambda x: x[:s], p["norms"][0])
+        x = renorm_inference(n0, jax.tree_util.tree_map(lambda x: x[:s], st[0]), obs)
+        return matmul(x, p["layers"][0]["kernel"][:s]) + p["layers"][0]["bias"]
+
+    return jax.vmap(one)(critic.params, critic.stats)
+
+
+def _norm_critic_head(critic: NormCritic, h0, act, loop: bool):
+    d = act.shape[-1]
+
+    def one(p, st, h):
+        n0 = jax.tree_util.tree_map(lambda x: x[-d:], p["norms"][0])
+        a = renorm_inference(n0, jax.tree_util.tree_map(lambda x: x[-d:], st[0]), act)
+        x = jax.nn.relu(matmul(a, p["layers"][0]["kernel"][-d:]) + h)
+        for i, layer in enumerate(p["layers"][1:], start=1):
+            x = matmul(renorm_inference(p["norms"][i], st[i], x), layer["kernel"]) + layer["bias"]
+            if i < len(p["layers"]) - 1:
+                x = jax.nn.relu(x)
+        return x[..., 0]
+
+    return _map_members(one, critic.steps.shape[0], loop, critic.params, critic.stats, h0)

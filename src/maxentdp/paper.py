@@ -1,5 +1,5 @@
 """The published numbers the package uses, read from its data file ``data/paper.toml``: the MaxEntDP
-authors' per-environment temperatures (Dong et al. 2025) and the seed report's Table 1."""
+authors' per-environment temperatures (Dong et al. 2025) and the extension study's Table 1."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def temperatures() -> dict[str, float]:
 
 
 def seed_table1() -> dict[tuple[str, str], tuple[float, Optional[float]]]:
-    """The seed report's final returns as {(environment name without version, variant): (mean, std)};
+    """The extension study's final returns as {(environment name without version, variant): (mean, std)};
     std is None where the report gives none (the UCB rows)."""
     out = {}
     for env, row in _data()["seed_table1"].items():
@@ -39,5 +39,5 @@ def seed_table1() -> dict[tuple[str, str], tuple[float, Optional[float]]]:
 
 
 def seed_table1_steps() -> int:
-    """The environment steps after which the seed report's Table 1 gives its returns."""
+    """The environment steps after which the extension study's Table 1 gives its returns."""
     return int(_data()["seed_table1"]["steps"])

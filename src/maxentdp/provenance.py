@@ -4,8 +4,8 @@ and the machine (saved in every run's ``config.json``).
 A seed fixes a run only together with these: the same seed and configuration give bitwise-identical results
 on the same machine and versions, but XLA compiles for the CPU it runs on and MuJoCo's releases need not
 compute the physics to the same bits, so on another processor or with another MuJoCo (both measured; another
-jaxlib likewise) a run follows another trajectory within a few thousand updates (README, "Reliability";
-``benchmarks/RESULTS.md``, fifteenth session).
+jaxlib likewise) a run follows another trajectory within a few thousand updates (docs/reliability.md;
+docs/results/mujoco-100k.md).
 """
 
 from __future__ import annotations

@@ -101,12 +101,22 @@ def find_run_dirs(runs_dir: Path) -> list[Path]:
     """Every run directory under ``runs_dir`` (itself included, any depth), sorted, except ``*.old-*``
     backups (``train --overwrite``) and anything inside a ``checkpoints`` directory."""
     runs_dir = Path(runs_dir)
-    found = []
-    for marker in runs_dir.rglob(CONFIG_FILE):
-        rel_parts = marker.parent.relative_to(runs_dir).parts
-        if any(BACKUP_INFIX in p for p in rel_parts) or CHECKPOINTS_DIR in rel_parts or not marker.is_file():
+    found, seen = [], set()
+    # os.walk follows symbolic links to directories (a runs tree assembled from links); each real directory
+    # is entered once, so a link cycle ends.
+    for root, subdirs, files in os.walk(runs_dir, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:
+            subdirs[:] = []
             continue
-        found.append(marker.parent)
+        seen.add(real)
+        here = Path(root)
+        rel_parts = here.relative_to(runs_dir).parts
+        if any(BACKUP_INFIX in p for p in rel_parts) or CHECKPOINTS_DIR in rel_parts:
+            subdirs[:] = []
+            continue
+        if CONFIG_FILE in files and (here / CONFIG_FILE).is_file():
+            found.append(here)
     return sorted(found)
 
 
@@ -127,6 +137,75 @@ def seed_group(run_dir: Path) -> list[int] | None:
 # --------------------------------------------------------------------------------------------
 # Reading (never locks: only complete files are read, and torn last lines are skipped)
 # --------------------------------------------------------------------------------------------
+
+#: How each reader of a run directory names it, and the fix for a path that is not one.
+_USES = {
+    "resume": (
+        "--resume",
+        "Point --resume at a directory written by `maxentdp train`, or start a new run with "
+        "`maxentdp train --run-dir <dir>` (without --resume).",
+    ),
+    "eval": ("`maxentdp eval`", "Pass `maxentdp eval` a run directory written by `maxentdp train`."),
+    "load": ("maxentdp.load()", "Pass maxentdp.load() a run directory written by `maxentdp train`."),
+}
+
+
+def read_run_config(run_dir: Path, use: str = "resume"):
+    """The :class:`~maxentdp.config.Config` that a run directory's config.json records (validated), or a
+    RunDirError worded for ``use``: ``"resume"`` (``train --resume``), ``"eval"`` or ``"load"``."""
+    from .config import Config, validate
+    from .errors import ConfigError
+
+    who, fix = _USES[use]
+    run_dir = Path(run_dir)
+    check_path_names(run_dir, who)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunDirError(f"{who} {run_dir}: that is a file, not a run directory. {fix}")
+    if not run_dir.is_dir():
+        raise RunDirError(f"Run directory {run_dir} does not exist. Check the path. {fix}")
+    path = run_dir / CONFIG_FILE
+    try:
+        saved = json.loads(path.read_text())
+        cfg = Config.from_dict(saved["config"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RunDirError(
+            f"{run_dir} is not a maxentdp run directory ({path.name} is missing or unreadable: "
+            f"{type(e).__name__}). {fix}"
+        ) from None
+    try:
+        validate(cfg)
+    except (ConfigError, TypeError, ValueError) as e:
+        field = getattr(e, "field", None)
+        what = f"an invalid {field} = {getattr(cfg, field)!r}" if field else f"an invalid configuration ({e})"
+        raise RunDirError(
+            f"{path} holds {what}: the file was edited or damaged (no option given on this command "
+            "line is the cause). Restore the value the run was started with (each checkpoint's "
+            "meta.json records the configuration it used), or start a new run."
+        ) from None
+    return cfg
+
+
+def saved_steps(run_dir: Path) -> int:
+    return read_run_config(run_dir).steps
+
+
+def merge_resume_config(saved, overrides: dict):
+    """Apply the options given with --resume; refuse changes of anything but the safe ones."""
+    import dataclasses
+
+    from .config import RESUME_SAFE, structural_fields
+
+    diffs = {k: (getattr(saved, k), v) for k, v in overrides.items() if k != "preset" and getattr(saved, k) != v}
+    refused = {k: d for k, d in diffs.items() if k not in RESUME_SAFE}
+    if refused:
+        lines = "; ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in refused.items())
+        kind = "structural " if any(k in structural_fields() for k in refused) else ""
+        raise RunDirError(
+            f"--resume cannot change {kind}settings of an existing run ({lines}). A resumed run "
+            f"continues the same experiment; only {', '.join(RESUME_SAFE)} may change. Start a new "
+            "run directory for a different configuration."
+        )
+    return dataclasses.replace(saved, **{k: v for k, (_, v) in diffs.items()})
 
 
 def read_metrics(run_dir: Path) -> dict:
@@ -178,6 +257,26 @@ def read_wall(run_dir: Path) -> dict[int, float]:
     except OSError:
         pass
     return out
+
+
+def truncate_wall(run_dir: Path, step: int) -> None:
+    """Cut ``wall.csv`` back to the rows of steps <= ``step`` (a resume from the checkpoint of ``step``: the
+    rows after it belong to the steps that are trained again), atomically; torn lines are dropped."""
+    path = Path(run_dir) / WALL_FILE
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError):
+        return
+    keep = ["step,wall_s"]
+    for line in lines:
+        cells = line.split(",")
+        try:
+            if len(cells) == 2 and int(cells[0]) <= step:
+                float(cells[1])
+                keep.append(line)
+        except ValueError:
+            continue  # the header, or a torn line
+    write_atomic(path, "\n".join(keep) + "\n")
 
 
 # --------------------------------------------------------------------------------------------
@@ -295,24 +394,9 @@ def claim_new(run_dir: Path, overwrite: bool) -> list[RunDirLock]:
     """
     run_dir = Path(run_dir)
     locks: list[RunDirLock] = []
-    if run_dir.exists() and not run_dir.is_dir():
-        raise RunDirError(f"--run-dir {run_dir} is an existing file, not a directory. Choose another --run-dir.")
-    if not run_dir.exists():
-        above = next((p for p in run_dir.parents if p.exists()), None)
-        if above is not None and not above.is_dir():
-            raise RunDirError(
-                f"Cannot create the run directory {run_dir}: {above} is a file. Choose another --run-dir."
-            )
+    check_new(run_dir, overwrite)
     if run_dir.is_dir() and not is_empty(run_dir):
         held = [run_dir, *(p.parent for p in run_dir.glob(f"*/{LOCK_FILE}"))]  # itself, and the seeds of --seeds
-        for d in held:
-            check_free(d)
-        if not overwrite:
-            raise RunDirError(
-                f"Run directory {run_dir} already exists and is not empty. Continue it with "
-                f"`maxentdp train --resume {run_dir}`, choose another --run-dir, or pass --overwrite "
-                "to move the old one aside (it is renamed, not deleted)."
-            )
         here = Path.cwd().resolve()
         if here == run_dir.resolve() or run_dir.resolve() in here.parents:
             raise RunDirError(
@@ -347,6 +431,169 @@ def claim_new(run_dir: Path, overwrite: bool) -> list[RunDirLock]:
         for lk in locks:
             lk.release()
     return [new]
+
+
+# --------------------------------------------------------------------------------------------
+# Checks before a run starts (no JAX: the command line runs them before it imports the trainer)
+# --------------------------------------------------------------------------------------------
+
+NAME_MAX = 255  # bytes of one path component on Linux, macOS and Windows file systems
+
+
+def check_path_names(path: Path, option: str) -> None:
+    """Refuse a path with a component longer than the file system allows (an OSError deep in the run)."""
+    for part in Path(path).parts:
+        n = len(os.fsencode(part))
+        if n > NAME_MAX:
+            raise RunDirError(
+                f"{option}: the path component {part[:24]}... is {n} bytes long, more than the {NAME_MAX} a file "
+                "system allows in one path component. Choose a shorter name."
+            )
+
+
+def check_new(run_dir: Path, overwrite: bool) -> None:
+    """What :func:`claim_new` refuses before it changes anything: a file in the way, a busy directory, an
+    existing non-empty one without ``overwrite``."""
+    run_dir = Path(run_dir)
+    check_path_names(run_dir, "--run-dir")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunDirError(f"--run-dir {run_dir} is an existing file, not a directory. Choose another --run-dir.")
+    if not run_dir.exists():
+        above = next((p for p in run_dir.parents if p.exists()), None)
+        if above is not None and not above.is_dir():
+            raise RunDirError(
+                f"Cannot create the run directory {run_dir}: {above} is a file. Choose another --run-dir."
+            )
+    if run_dir.is_dir() and not is_empty(run_dir):
+        for d in [run_dir, *(p.parent for p in run_dir.glob(f"*/{LOCK_FILE}"))]:
+            check_free(d)
+        if not overwrite:
+            raise RunDirError(
+                f"Run directory {run_dir} already exists and is not empty. Continue it with "
+                f"`maxentdp train --resume {run_dir}`, choose another --run-dir, or pass --overwrite "
+                "to move the old one aside (it is renamed, not deleted)."
+            )
+
+
+def parse_seeds(seeds) -> list[int]:
+    """The seeds of ``--seeds`` (or ``train(seeds=...)``) as distinct integers in range, or a ConfigError."""
+    from .config import MAX_SEED
+    from .errors import ConfigError
+
+    ok = isinstance(seeds, (list, tuple, range)) and all(
+        isinstance(s, (int, np.integer)) and not isinstance(s, (bool, np.bool_)) for s in seeds
+    )
+    if not ok:
+        raise ConfigError(
+            f"Invalid seeds={seeds!r}: give a list of distinct integers such as [0, 1, 2] "
+            "(on the command line: --seeds 0,1,2)."
+        )
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
+        raise ConfigError(
+            f"Invalid --seeds={','.join(map(str, seeds))}: give distinct integers from 0 to {MAX_SEED}, "
+            "such as --seeds 0,1,2,3,4."
+        )
+    return seeds
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux ``MemAvailable``; else the free pages), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_replay_memory(cfg, obs_dim: int, act_dim: int, seeds: int = 1) -> None:
+    """Refuse a replay buffer larger than the memory available (the buffer is allocated at the start, and an
+    over-committed one is killed mid-run instead)."""
+    from .errors import ConfigError
+    from .replay import predicted_nbytes
+
+    capacity = cfg.resolved_buffer_size
+    need = seeds * predicted_nbytes(capacity, obs_dim, act_dim)
+    have = available_memory()
+    if have is not None and need > have:
+        given = f"--buffer-size {cfg.buffer_size}" if cfg.buffer_size is not None else f"--steps {cfg.steps}"
+        raise ConfigError(
+            f"The replay buffer of {capacity:,} transitions ({given}"
+            + ("" if cfg.buffer_size is not None else ", which sets the buffer size when --buffer-size is not given")
+            + f") needs {need / 2**30:,.1f} GiB{f' for {seeds} seeds' if seeds > 1 else ''}, more than the "
+            f"{have / 2**30:,.1f} GiB of memory available. Pass a smaller --buffer-size (the paper keeps 1e6 "
+            "transitions) or fewer steps."
+        )
+
+
+def _probe_env(cfg, seeds: int) -> None:
+    """Create (and close) the run's environment: an unknown id or a broken one fails here, and the replay's
+    size is checked against the memory."""
+    from . import envs
+
+    env = envs.make_env(cfg.env)
+    try:
+        obs_dim, act_dim = envs.env_dims(env)
+    finally:
+        env.close()
+    check_replay_memory(cfg, obs_dim, act_dim, seeds)
+
+
+def precheck_new(cfg, run_dir, overwrite: bool, seeds=None) -> None:
+    """Everything a new run (``maxentdp train``) can be refused for before JAX is imported: the options, the
+    seeds, the run directory, the environment id and the replay's memory. Changes nothing."""
+    from .config import validate
+
+    validate(cfg)
+    n = 1 if seeds is None else len(parse_seeds(seeds))
+    if run_dir is not None:
+        check_new(Path(run_dir), overwrite)
+    _probe_env(cfg, n)
+
+
+def precheck_resume(run_dir, overrides: dict) -> None:
+    """The same for ``maxentdp train --resume RUN_DIR``: a readable run directory (or group of seeds) that
+    this process can write, its configuration with the options given, its environment and replay."""
+    from .config import validate
+
+    run_dir = Path(run_dir)
+    check_path_names(run_dir, "--resume")
+    group = seed_group(run_dir)
+    dirs = [seed_dir(run_dir, s) for s in group] if group else [run_dir]
+    cfgs = [merge_resume_config(read_run_config(d), overrides) for d in dirs]
+    for d in dirs:
+        check_free(d)  # a live run's directory: refused as busy (before any probe file is written into it)
+        for sub in (d, d / CHECKPOINTS_DIR):
+            if sub.is_dir() and not _writable(sub):
+                raise RunDirError(
+                    f"--resume {run_dir}: {sub} cannot be written by this process (its permissions, an "
+                    "immutable attribute or a read-only file system), and a resumed run writes its "
+                    "checkpoints and metrics there. Make it writable (e.g. `chmod u+w`, `chattr -i`), or copy "
+                    "the run to a writable place and resume the copy."
+                )
+    for c in cfgs:
+        validate(c)
+    _probe_env(cfgs[0], len(cfgs))
+
+
+def _writable(d: Path) -> bool:
+    """Whether a file can be created in ``d`` (tried: ``os.access`` does not see every reason it cannot)."""
+    probe = Path(d) / f"{TMP_PREFIX}probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+    except OSError:
+        return False
+    try:
+        probe.unlink()
+    except OSError:
+        pass
+    return True
 
 
 def write_atomic(path: Path, text: str) -> None:

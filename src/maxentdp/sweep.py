@@ -8,14 +8,23 @@ saved in its run directory); one that fails is retried (resuming) up to ``retrie
 error (exit status 2) is not retried. The sweep's own state is only what is on disk, so rerunning the
 same command after a crash, a Ctrl-C or a lost node continues where it stopped. With
 ``vectorize`` the seeds of a task-variant share one ``train --seeds`` process (same directories).
+
+On a Ray cluster (``--backend ray --address ...``, docs/cluster.md) the runs directory must be one file system
+that every node sees at the same path: the sweep checks it on start (one probe task per node) and refuses
+with one paragraph when a node cannot see or write it. Each attempt of a trial is recorded (its node, the
+step it started from, how it ended) in ``sweep.json`` and the trial's ``trial.json``; a trial whose node is
+lost is retried (resuming from its newest checkpoint on another node) like a failed one, up to ``retries``
+times, once the lost attempt's process has let go of the run directory's lock.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import json
+import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -91,19 +100,58 @@ def write_trial_config(unit: list[Trial], exp_dir: Path) -> Path:
 
 
 STOP_FILE = rundir.STOP_FILE  # in a sweep's logs directory: its running Ray trials stop when it appears
+NODE_SUFFIX = ".node.json"  # beside a trial's log: where its current Ray attempt runs (written by the task)
+LOCK_WAIT_S = 300.0  # a trial waits this long for a lost attempt's process to release its run directory
+STORAGE_PROBE_S = 120.0  # how long the storage check waits for each node's probe task
 
 
-def run_trial_process(args: list[str], log_path: str, procs: set | None = None, stop_file: str | None = None) -> int:
+def _parent_death_signal():
+    """A ``preexec_fn`` (Linux) that makes the trial receive SIGTERM, and so checkpoint and stop, when the thread
+    that started it dies: a sweep or a Ray worker killed outright leaves no orphan trial writing its run
+    directory. None where ``prctl`` is not available."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: the forked child only calls it
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def preexec():
+        prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died before the call: stop now (nothing is written yet)
+            os._exit(130)
+
+    return preexec
+
+
+def run_trial_process(
+    args: list[str],
+    log_path: str,
+    procs: set | None = None,
+    stop_file: str | None = None,
+    where: str = "",
+    env: dict | None = None,
+) -> int:
     """Run ``python -m maxentdp ARGS`` (this machine's python), output appended to ``log_path``; exit status.
 
     The trial is stopped cleanly (SIGTERM: it checkpoints) when this process is cancelled or, checked every
-    second, when ``stop_file`` exists."""
+    second, when ``stop_file`` exists, and (Linux) when this process dies. ``where`` (e.g. the Ray node) goes
+    into the log's header line; ``env``: variables added to this process's environment."""
     cmd = [sys.executable, "-m", "maxentdp", *args]
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
-        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')}{f' {where}' if where else ''} {' '.join(cmd)}\n")
         log.flush()
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **env} if env else None,
+            preexec_fn=_parent_death_signal(),
+        )
         if procs is not None:
             procs.add(proc)
         try:
@@ -142,16 +190,82 @@ def stop_on_sigterm() -> None:
         signal.signal(signal.SIGTERM, handler)
 
 
-def _ray_trial(args: list[str], log: str) -> int:
+def _node_info() -> dict:
+    """The Ray node this task runs on: its id, IP address and host name (and this worker's PID)."""
+    import ray
+
+    return {
+        "node": ray.get_runtime_context().get_node_id(),
+        "node_ip": ray.util.get_node_ip_address(),
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+    }
+
+
+def _node_name(info: dict | None) -> str:
+    if not info or not info.get("node"):
+        return "an unknown node"
+    return f"node {info['node'][:12]} ({info.get('node_ip', '?')}, host {info.get('host', '?')})"
+
+
+def gpu_memory_env(gpus: float) -> dict:
+    """Environment of a trial holding a fraction of a GPU: JAX takes 75% of a GPU's memory by default, so two
+    trials sharing one would not both start; each gets its share (90% of it, for the CUDA context) instead.
+    An ``XLA_PYTHON_CLIENT_MEM_FRACTION`` or ``XLA_PYTHON_CLIENT_PREALLOCATE`` already set on the node is kept."""
+    if not 0 < gpus < 1 or {"XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE"} & set(os.environ):
+        return {}
+    return {"XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 * gpus:.3f}"}
+
+
+def _ray_trial(args: list[str], log: str, exp_dir: str, gpus: float = 0.0) -> dict:
     """A Ray task: on the worker, with its own python; the runs dir must be on a shared file system.
 
-    Besides Ray's cancellation, the task watches the sweep's stop file (next to the log), which the sweep
-    writes when it is stopped: a cancellation does not always reach a running task's Python."""
-    return run_trial_process(args, log, stop_file=str(Path(log).parent / STOP_FILE))
+    It first writes where it runs beside the log (so that the sweep can name the node if the node is lost)
+    and checks that it sees the experiment's directory; besides Ray's cancellation, it watches the sweep's
+    stop file (next to the log), which the sweep writes when it is stopped: a cancellation does not always
+    reach a running task's Python. Returns the node and the trial's exit status (None with an ``error``)."""
+    info = _node_info()
+    copy = Path(exp_dir) / rundir.EXPERIMENT_COPY
+    if not copy.is_file():
+        return {
+            **info,
+            "exit": None,
+            "error": f"{_node_name(info)} cannot see the runs directory: {copy}, which the sweep wrote, is "
+            "not there (the runs directory must be shared by every node; docs/cluster.md)",
+        }
+    try:
+        Path(log).parent.mkdir(parents=True, exist_ok=True)
+        rundir.write_atomic(Path(log).with_name(Path(log).stem + NODE_SUFFIX), json.dumps(info))
+    except OSError as e:
+        return {**info, "exit": None, "error": f"{_node_name(info)} cannot write the runs directory ({e})"}
+    where = f"on {_node_name(info)}"
+    stop = str(Path(log).parent / STOP_FILE)
+    rc = run_trial_process(args, log, stop_file=stop, where=where, env=gpu_memory_env(gpus))
+    return {**info, "exit": rc}
+
+
+def _probe_storage(exp_dir: str, token: str) -> dict:
+    """A Ray task pinned to one node: does this node see the file the sweep wrote in the experiment's directory,
+    and can it write one there itself? Returns the node and the problem (None when there is none)."""
+    info = _node_info()
+    driver_file = Path(exp_dir) / f"{rundir.TMP_PREFIX}probe-{token}"
+    try:
+        seen = driver_file.read_text()
+    except OSError as e:
+        return {**info, "problem": f"cannot see the file the sweep wrote there ({driver_file}: {e.strerror or e})"}
+    if seen != token:
+        return {**info, "problem": f"sees another file at {driver_file} than the one the sweep wrote"}
+    mine = Path(exp_dir) / f"{rundir.TMP_PREFIX}probe-{token}-{info['node']}"
+    try:
+        mine.write_text(token)
+    except OSError as e:
+        return {**info, "problem": f"cannot write there ({mine}: {e.strerror or e})"}
+    return {**info, "problem": None, "file": str(mine)}
 
 
 # ------------------------------------------------------------------------------------------------
-# Backends: submit(trial, cmd, log) -> handle; wait() -> [(handle, exit status)] of finished ones
+# Backends: submit(args, log) -> handle; wait() -> [(handle, result)] of finished ones, where a result
+# is {"exit": status or None, "error": text (when exit is None), "lost": bool, "node", "node_ip", "host"}
 # ------------------------------------------------------------------------------------------------
 
 
@@ -161,11 +275,15 @@ class LocalBackend:
         self.capacity = parallel
         self.futures = {}
         self.procs = set()
+        self.host = socket.gethostname()
 
     def submit(self, args: list[str], log: Path):
         fut = self.pool.submit(run_trial_process, args, str(log), self.procs)
         self.futures[fut] = args
         return fut
+
+    def where(self, handle) -> dict:
+        return {"host": self.host}
 
     def wait(self, timeout: float | None = None):
         done, _ = cf.wait(list(self.futures), timeout=timeout, return_when=cf.FIRST_COMPLETED)
@@ -173,9 +291,9 @@ class LocalBackend:
         for fut in done:
             self.futures.pop(fut)
             try:
-                out.append((fut, fut.result()))
+                out.append((fut, {"exit": fut.result(), "host": self.host}))
             except Exception as e:  # the launcher itself failed (e.g. no such python)
-                out.append((fut, f"launch failed: {type(e).__name__}: {e}"))
+                out.append((fut, {"exit": None, "error": f"launch failed: {type(e).__name__}: {e}", "host": self.host}))
         return out
 
     def close(self):
@@ -186,10 +304,27 @@ class LocalBackend:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-class RayBackend:
-    """Each trial is a Ray task with ``cpus``/``gpus`` resources; Ray places it on any node."""
+def _ray_error(e: BaseException) -> str:
+    """The exception's type and first sentence (Ray's messages run on for lines)."""
+    first = (str(e).strip().splitlines() or [""])[0].split(". ")[0].rstrip(".")
+    return f"{type(e).__name__}: {first[:200]}"
 
-    def __init__(self, address: str | None, cpus: float, gpus: float):
+
+def _check_reachable(address: str, timeout: float = 10.0) -> None:
+    """Raise ConnectionError at once when nothing listens at a ``HOST:PORT`` address (``ray.init`` would wait for
+    minutes); other forms (``auto``, ``ray://...``) are left to Ray."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "/" in address:
+        return
+    with socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=timeout):
+        pass
+
+
+class RayBackend:
+    """Each trial is a Ray task with ``cpus``/``gpus`` (and custom ``resources``); Ray places it on any node
+    that has them."""
+
+    def __init__(self, address: str | None, cpus: float, gpus: float, resources: dict | None = None):
         try:
             import ray
         except ImportError:
@@ -199,25 +334,145 @@ class RayBackend:
             ) from None
         self.ray = ray
         self.started = not ray.is_initialized()
+        self.cluster = bool(address)  # joined an existing cluster (else: a Ray instance of its own, one node)
         if self.started:
-            if address:
-                ray.init(address=address)
-            else:  # a local Ray instance on this machine
-                ray.init(include_dashboard=False, log_to_driver=False)
-        self._task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=0)(_ray_trial)
+            try:
+                if address:
+                    _check_reachable(address)
+                    ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
+                else:  # a local Ray instance on this machine
+                    ray.init(include_dashboard=False, log_to_driver=False)
+            except Exception as e:  # no cluster there, a refused token, a version mismatch, ...
+                raise ConfigError(
+                    f"Cannot {'connect to the Ray cluster at ' + address if address else 'start Ray'} "
+                    f"({_ray_error(e)}). Start the cluster first (`ray start --head` on the head node, "
+                    "`ray start --address=HEAD_IP:PORT` on the others; docs/cluster.md), give its address "
+                    "(`--address auto` on one of its nodes, or HEAD_IP:PORT), and install the same Ray version "
+                    "everywhere; a cluster with token authentication also needs its token on this machine."
+                ) from None
+        self.cpus, self.gpus, self.resources = cpus, gpus, dict(resources or {})
+        self._task = ray.remote(num_cpus=cpus, num_gpus=gpus, resources=self.resources or None, max_retries=0)(
+            _ray_trial
+        )
         stop_on_sigterm()  # ray.init replaces the SIGTERM handler with one that aborts the driver
         self.capacity = None  # Ray queues the tasks; its resources decide how many run at once
         self.refs = {}
         self.stop_files = set()
+
+    def nodes(self) -> list[dict]:
+        """The cluster's live nodes: id, IP address and total resources."""
+        return [
+            {"node": n["NodeID"], "node_ip": n.get("NodeManagerAddress"), "resources": n.get("Resources", {})}
+            for n in self.ray.nodes()
+            if n.get("Alive")
+        ]
+
+    def fits(self, node: dict) -> bool:
+        """Whether a node has, in total, the resources of one trial."""
+        have = node["resources"]
+        need = {"CPU": self.cpus, "GPU": self.gpus, **self.resources}
+        return all(have.get(k, 0.0) >= v for k, v in need.items() if v > 0)
+
+    def check_storage(self, exp_dir: Path, quiet: bool = False) -> list[dict]:
+        """Refuse (ConfigError, one paragraph) a runs directory that a node which can run trials cannot see or
+        write: one probe task pinned to each such node reads a file this process wrote in ``exp_dir`` and
+        writes one that this process then reads. Returns the live nodes (for the sweep's record)."""
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        nodes = self.nodes()
+        able = [n for n in nodes if self.fits(n)]
+        if not able and not quiet:
+            print(
+                f"note: no node of the cluster has the resources of one trial ({self._need()}); the trials "
+                "wait until one joins",
+                file=sys.stderr,
+            )
+        token = f"{os.getpid()}-{time.time_ns()}"
+        mine = exp_dir / f"{rundir.TMP_PREFIX}probe-{token}"
+        mine.write_text(token)
+        probe = self.ray.remote(num_cpus=0, max_retries=0)(_probe_storage)
+        refs = {
+            probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["node"], soft=False)).remote(
+                str(exp_dir), token
+            ): n
+            for n in able
+        }
+        problems, silent, broken = [], [], []
+        try:
+            done, late = self.ray.wait(list(refs), num_returns=len(refs), timeout=STORAGE_PROBE_S)
+            for ref in done:
+                n = refs[ref]
+                try:
+                    r = self.ray.get(ref)
+                except self.ray.exceptions.RayTaskError as e:  # the node cannot run the sweep's code
+                    broken.append(f"node {n['node'][:12]} ({n['node_ip']}): {_ray_error(e)}")
+                    continue
+                except Exception as e:  # the node died meanwhile, or its worker could not start
+                    silent.append(f"node {n['node'][:12]} ({n['node_ip']}): {_ray_error(e)}")
+                    continue
+                if r["problem"] is None:
+                    try:
+                        ok = Path(r["file"]).read_text() == token
+                    except OSError:
+                        ok = False
+                    if not ok:
+                        r["problem"] = (
+                            f"writes its files there where the sweep cannot see them ({r['file']} is missing "
+                            "on this machine)"
+                        )
+                if r["problem"] is not None:
+                    problems.append(f"{_node_name(r)} {r['problem']}")
+            for ref in late:
+                self.ray.cancel(ref, force=True)
+                n = refs[ref]
+                silent.append(f"node {n['node'][:12]} ({n['node_ip']}): no answer in {STORAGE_PROBE_S:.0f} s")
+        finally:
+            for p in exp_dir.glob(f"{rundir.TMP_PREFIX}probe-{token}*"):
+                p.unlink(missing_ok=True)
+        if broken:
+            raise ConfigError(
+                f"A node of the Ray cluster cannot run the sweep's code ({'; '.join(broken)}). Install the same "
+                "maxentdp and Ray (`pip install 'maxentdp[ray]'`) in the Python environment of every node, then "
+                "restart its Ray (`ray stop; ray start --address=HEAD_IP:PORT`)."
+            )
+        if problems:
+            raise ConfigError(
+                f"The runs directory {exp_dir} is not shared by every node of the Ray cluster: "
+                f"{'; '.join(problems)}. Each trial writes its run directory there from the node it runs on, "
+                "and the sweep reads them back, so --runs-dir must be a file system that every node (and the "
+                "machine of the sweep) mounts at the same path, e.g. NFS. Mount it there or give a shared "
+                "--runs-dir; without shared storage, run one `--backend local` sweep per machine, each with "
+                "its own --seeds or --only, and report them together (docs/cluster.md)."
+            )
+        if silent and not quiet:
+            print(
+                f"note: the storage check got no answer from {'; '.join(silent)}; a trial that lands there checks "
+                "the runs directory before it starts",
+                file=sys.stderr,
+            )
+        return nodes
+
+    def _need(self) -> str:
+        need = {"CPU": self.cpus, "GPU": self.gpus, **self.resources}
+        return ", ".join(f"{k} {v:g}" for k, v in need.items() if v > 0) or "nothing"
 
     def submit(self, args: list[str], log: Path):
         stop = Path(log).parent / STOP_FILE
         if stop not in self.stop_files:  # a stop file left by an earlier, stopped sweep
             stop.unlink(missing_ok=True)
             self.stop_files.add(stop)
-        ref = self._task.remote(args, str(log))
-        self.refs[ref] = args
+        node_file = Path(log).with_name(Path(log).stem + NODE_SUFFIX)
+        node_file.unlink(missing_ok=True)  # the task writes it when it starts
+        ref = self._task.remote(args, str(log), str(Path(log).parent.parent), self.gpus)
+        self.refs[ref] = (args, node_file)
         return ref
+
+    def where(self, handle) -> dict:
+        """Where the task runs (written by the task when it started; {} while it waits for a node)."""
+        try:
+            return json.loads(self.refs[handle][1].read_text())
+        except (KeyError, OSError, ValueError):
+            return {}
 
     def wait(self, timeout: float | None = None):
         # Wait in one-second slices: a signal handler (SIGTERM, Ctrl-C) only runs when the main thread is
@@ -227,11 +482,15 @@ class RayBackend:
             done, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=1.0)
         out = []
         for ref in done:
+            info = self.where(ref)
             self.refs.pop(ref)
             try:
                 out.append((ref, self.ray.get(ref)))
-            except Exception as e:  # worker or node lost
-                out.append((ref, f"ray task failed: {type(e).__name__}: {str(e).splitlines()[0][:200]}"))
+            except Exception as e:  # the task failed: its node lost, its worker killed, ...
+                lost = isinstance(e, getattr(self.ray.exceptions, "NodeDiedError", ()))
+                if not lost and info.get("node"):
+                    lost = info["node"] not in {n["node"] for n in self.nodes()}
+                out.append((ref, {**info, "exit": None, "error": _ray_error(e), "lost": lost}))
         return out
 
     def close(self):
@@ -319,6 +578,69 @@ def _log_path(exp_dir: Path, t: Trial, group: bool = False) -> Path:
     return rundir.trial_log(exp_dir, t.env, t.variant, None if group else t.seed)
 
 
+def check_resources(resources) -> dict:
+    """``--resources-per-trial``: a JSON object (or dict) of custom Ray resource names and non-negative amounts."""
+    if resources is None or resources == "":
+        return {}
+    data = resources
+    if isinstance(resources, str):
+        try:
+            data = json.loads(resources)
+        except ValueError as e:
+            data = e
+    ok = isinstance(data, dict) and all(
+        isinstance(k, str) and k and isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0
+        for k, v in data.items()
+    )
+    if not ok or {"CPU", "GPU"} & set(data):
+        raise ConfigError(
+            f"Invalid --resources-per-trial {resources!r}: give a JSON object of the custom Ray resources "
+            "each trial reserves, e.g. '{\"a100\": 1}' (resources the nodes were started with, `ray start "
+            "--resources`); CPUs and GPUs have --cpus-per-trial and --gpus-per-trial."
+        )
+    return {k: float(v) for k, v in data.items()}
+
+
+def _previous_history(status_path: Path) -> dict:
+    """{trial key: attempts} recorded by an earlier sweep of this experiment (its sweep.json), to continue."""
+    try:
+        trials = json.loads(status_path.read_text())["trials"]
+        return {k: list(r.get("history", [])) for k, r in trials.items() if isinstance(r, dict)}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def _write_trial_file(exp: Experiment, t: Trial, rec: dict) -> None:
+    """``trial.json`` in the trial's run directory: which trial of which experiment it is, and its attempts
+    (node, steps, outcome); not written into a directory that another process holds."""
+    rd = Path(rec["run_dir"])
+    if rd.is_dir() and rundir.holder(rd) is None:
+        _write_json(
+            rd / rundir.TRIAL_FILE,
+            {
+                "experiment": exp.name,
+                "env": t.env,
+                "variant": t.variant,
+                "seed": t.seed,
+                "steps": t.config.steps,
+                "nodes": [h["node"] for h in rec["history"] if h.get("node")],
+                "attempts": rec["history"],
+            },
+        )
+
+
+def _unit_holder(unit: list[Trial], exp_dir: Path) -> tuple[str, Path] | None:
+    """(PID, directory) of a live process holding a run directory of ``unit``, or None."""
+    dirs = [t.run_dir(exp_dir) for t in unit]
+    if len(unit) > 1:
+        dirs.insert(0, dirs[0].parent)
+    for d in dirs:
+        pid = rundir.holder(d)
+        if pid is not None:
+            return pid, d
+    return None
+
+
 def run_sweep(
     exp: Experiment,
     runs_dir: Path,
@@ -332,12 +654,16 @@ def run_sweep(
     quiet: bool = False,
     heartbeat_s: float = 600.0,
     skip_recorded=(),
+    resources=None,
 ) -> dict:
     """Run every unfinished trial; returns {trial key: record}. Records are also kept in sweep.json.
 
     Each trial's start and end is printed, and every ``heartbeat_s`` seconds one line per running trial
     (the step its metrics reached, its newest evaluation return, its wall time so far): a long sweep is
-    never silent for hours.
+    never silent for hours. A record's ``history`` lists every attempt (this sweep's and earlier ones'):
+    where it ran (Ray node id, IP address, host), the step it started from and reached, and its outcome
+    (``done``, ``exit N``, ``node lost: ...``, ``stopped``); ``attempts`` counts this sweep's, which
+    ``retries`` bounds.
 
     With ``vectorize`` the seeds of each task-variant run as one ``train --seeds`` process (one vmapped
     update; the same run directories), where their state allows (see :func:`group_command`).
@@ -345,6 +671,9 @@ def run_sweep(
     ``skip_recorded``: evaluations.csv files of earlier reports; a trial whose task, variant and seed they
     record evaluated at its step budget counts as done ("done (recorded)") though its run directory is
     gone, e.g. when a study moves to a new machine. The record's configuration is not checked.
+
+    ``address`` (Ray): an existing cluster, whose nodes must all see ``runs_dir`` (checked on start);
+    ``resources``: custom Ray resources each trial reserves (a dict, or its JSON text).
     """
     if parallel < 1 or retries < 0 or cpus < 0 or gpus < 0 or not heartbeat_s > 0:
         raise ConfigError(
@@ -352,11 +681,13 @@ def run_sweep(
             f"{cpus}, --gpus-per-trial={gpus}, --heartbeat={heartbeat_s}): use --parallel >= 1, "
             "--heartbeat > 0 and non-negative others."
         )
+    resources = check_resources(resources)
     recorded = recorded_runs(skip_recorded)  # a bad file is refused before anything is written
     exp_dir = rundir.experiment_dir(runs_dir, exp.name)
     exp_dir.mkdir(parents=True, exist_ok=True)
     _save_experiment_copy(exp, exp_dir)
     status_path = exp_dir / rundir.SWEEP_FILE
+    earlier = _previous_history(status_path)
     records = {}
     todo = []
     for t in exp.trials:
@@ -371,6 +702,7 @@ def run_sweep(
             "attempts": 0,
             "status": "pending",
             "exit": None,
+            "history": earlier.get(t.key, []),
         }
         if reached_step(rd) >= t.config.steps and rundir.is_run_dir(rd):
             rec["status"] = "done (skipped)"
@@ -380,12 +712,13 @@ def run_sweep(
         else:
             todo.append(t)
         records[t.key] = rec
+    cluster = []
 
     def save_status():
-        _write_json(
-            status_path,
-            {"experiment": exp.name, "file": str(exp.path), "updated": time.strftime("%F %T"), "trials": records},
-        )
+        status = {"experiment": exp.name, "file": str(exp.path), "updated": time.strftime("%F %T")}
+        if cluster:
+            status["cluster"] = cluster
+        _write_json(status_path, {**status, "trials": records})
 
     # units of work: one trial each, or (vectorize) the unfinished seeds of one task-variant together
     queue = [[t] for t in todo]
@@ -404,9 +737,10 @@ def run_sweep(
         )
     if not todo:
         return records
-    be = LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus)
+    be = LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus, resources)
     running = {}
     started = {}
+    held_since = {}  # first trial of a unit -> when its run directory was first found held by another process
 
     def submit(unit):
         args, log = None, _log_path(exp_dir, unit[0])
@@ -423,15 +757,110 @@ def run_sweep(
         for t in unit:
             rec = records[t.key]
             rec["attempts"] += 1
-            rec["status"] = "running"
+            rec["status"] = "running" if be.capacity is not None else "queued"  # Ray: until a node takes it
             rec["log"] = str(log)
             started[t.key] = time.time()
+            reached = reached_step(t.run_dir(exp_dir))
+            rec["history"].append({"attempt": rec["attempts"], "started": time.strftime("%F %T"), "from_step": reached})
             if not quiet:
-                reached = reached_step(t.run_dir(exp_dir))
                 how = f"resume from step {reached}" if reached else "new"
                 again = f", attempt {rec['attempts']}" if rec["attempts"] > 1 else ""
                 print(f"{time.strftime('%H:%M:%S')} start {t.key} ({how}{again})", file=sys.stderr)
         running[be.submit(args, log)] = unit
+
+    def submit_ready() -> bool:
+        """Submit what the capacity allows; True when a unit is held back (its run directory still locked)."""
+        deferred = []
+        while queue and (be.capacity is None or len(running) < be.capacity):
+            unit = queue.pop(0)
+            held = _unit_holder(unit, exp_dir)
+            key = unit[0].key
+            if held is not None and time.time() - held_since.setdefault(key, time.time()) < LOCK_WAIT_S:
+                if records[key]["status"] != "waiting":
+                    for t in unit:
+                        records[t.key]["status"] = "waiting"
+                    if not quiet:
+                        print(
+                            f"{time.strftime('%H:%M:%S')} wait {key}: {held[1]} is still held by process "
+                            f"{held[0] or '?'} (e.g. a lost attempt that has not stopped yet); it starts when that "
+                            f"lets go, or after {LOCK_WAIT_S:.0f} s",
+                            file=sys.stderr,
+                        )
+                deferred.append(unit)
+                continue
+            held_since.pop(key, None)
+            submit(unit)
+        queue[:0] = deferred
+        return bool(deferred)
+
+    def finish(handle, res: dict) -> list[Trial]:
+        """Record a finished unit; returns its trials to retry."""
+        unit = running.pop(handle)
+        rc = res.get("exit")
+        node = {k: res[k] for k in ("node", "node_ip", "host") if res.get(k)}
+        retry = []
+        for t in unit:
+            rec = records[t.key]
+            rd = Path(rec["run_dir"])
+            entry = rec["history"][-1]
+            entry.update(node, ended=time.strftime("%F %T"), step=reached_step(rd))
+            rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.time() - started[t.key], 1)
+            rec["exit"] = rc if rc is not None else res.get("error")
+            if node.get("node"):
+                rec["node"] = node["node"]
+            if rc is None:
+                entry["outcome"] = f"{'node lost' if res.get('lost') else 'task failed'}: {res.get('error')}"
+            else:
+                entry["outcome"] = "done" if rc == 0 else f"exit {rc}"
+            if rc == 0 and reached_step(rd) >= t.config.steps:
+                rec["status"] = "done"
+                rec["final_eval"] = final_eval(rd)
+            elif rc == EXIT_CONFIG:
+                rec["status"] = "config error"
+            elif rec["attempts"] <= retries:
+                rec["status"] = "retrying"
+                retry.append(t)
+            else:
+                rec["status"] = "failed"
+            rec["retries_left"] = max(0, retries + 1 - rec["attempts"])
+            _write_trial_file(exp, t, rec)
+            if not quiet:
+                what = f"exit {rc}" if rc is not None else entry["outcome"]
+                if res.get("lost"):
+                    try:  # how long before the sweep heard of it the trial last wrote a metrics row
+                        quiet_s = time.time() - (rd / rundir.METRICS_FILE).stat().st_mtime
+                        what += f"; its last metrics row was written {quiet_s:.0f} s before this"
+                    except OSError:
+                        pass
+                on = _node_name(node) if node.get("node") else f"host {node.get('host', '?')}"
+                print(
+                    f"[{sum(r['status'].startswith('done') for r in records.values())}/{len(records)}] "
+                    f"{t.key}: {rec['status']} ({what}; on {on}"
+                    f", attempt {rec['attempts']} of at most {retries + 1}, from step {entry['from_step']} to "
+                    f"{entry['step']})",
+                    file=sys.stderr,
+                )
+        return retry
+
+    def note_landed() -> bool:
+        """Ray: a queued trial whose task has started on a node is running there; True while any still waits."""
+        waiting = False
+        for handle, unit in running.items():
+            if records[unit[0].key]["status"] != "queued":
+                continue
+            info = be.where(handle)
+            if not info.get("node"):
+                waiting = True
+                continue
+            node = {k: info[k] for k in ("node", "node_ip", "host") if info.get(k)}
+            for t in unit:
+                rec = records[t.key]
+                rec.update(status="running", node=node["node"])
+                rec["history"][-1].update(node, running_since=time.strftime("%F %T"))
+                if not quiet:
+                    print(f"{time.strftime('%H:%M:%S')} running {t.key} on {_node_name(node)}", file=sys.stderr)
+            save_status()
+        return waiting
 
     def heartbeat():
         for unit in running.values():
@@ -444,64 +873,53 @@ def run_sweep(
                 )
 
     last_beat = time.time()
-
+    closed = False
     try:
+        if isinstance(be, RayBackend) and be.cluster:
+            cluster[:] = be.check_storage(exp_dir, quiet=quiet)
+            save_status()
         while queue or running:
-            while queue and (be.capacity is None or len(running) < be.capacity):
-                submit(queue.pop(0))
+            holding = submit_ready()
             save_status()
             if not running:
+                time.sleep(1.0)  # only units waiting for a lock are left
                 continue
-            finished = be.wait(timeout=min(60.0, heartbeat_s))
+            queued = note_landed()
+            finished = be.wait(timeout=2.0 if holding or queued else min(60.0, heartbeat_s))
             if not quiet and time.time() - last_beat >= heartbeat_s:
                 heartbeat()
                 last_beat = time.time()
-            for handle, rc in finished:
-                unit = running.pop(handle)
-                retry = []
-                for t in unit:
-                    rec = records[t.key]
-                    rec["exit"] = rc
-                    rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.time() - started[t.key], 1)
-                    rd = Path(rec["run_dir"])
-                    if rd.is_dir() and rundir.holder(rd) is None:  # (not into a directory another process writes)
-                        _write_json(
-                            rd / rundir.TRIAL_FILE,
-                            {
-                                "experiment": exp.name,
-                                "env": t.env,
-                                "variant": t.variant,
-                                "seed": t.seed,
-                                "steps": t.config.steps,
-                            },
-                        )
-                    if rc == 0 and reached_step(rd) >= t.config.steps:
-                        rec["status"] = "done"
-                        rec["final_eval"] = final_eval(rd)
-                    elif rc == EXIT_CONFIG:
-                        rec["status"] = "config error"
-                    elif rec["attempts"] <= retries:
-                        rec["status"] = "retrying"
-                        retry.append(t)
-                    else:
-                        rec["status"] = "failed"
-                    if not quiet:
-                        print(
-                            f"[{sum(r['status'].startswith('done') for r in records.values())}/{len(records)}] "
-                            f"{t.key}: {rec['status']} (exit {rc}, attempt {rec['attempts']})",
-                            file=sys.stderr,
-                        )
+            for handle, res in finished:
+                retry = finish(handle, res)
                 if retry:
                     queue.append(retry)
                 save_status()
     except KeyboardInterrupt:
-        for unit in running.values():
+        where = {h: be.where(h) for h in running}
+        closed = True
+        be.close()  # the running trials checkpoint and stop (Ray: up to 150 s)
+        for handle, unit in running.items():
+            node = {k: v for k, v in where[handle].items() if k in ("node", "node_ip", "host")}
             for t in unit:
-                records[t.key]["status"] = "interrupted"
+                rec = records[t.key]
+                rd = Path(rec["run_dir"])
+                rec["status"] = "interrupted"
+                entry = rec["history"][-1]
+                entry.update(node, ended=time.strftime("%F %T"), step=reached_step(rd), outcome="stopped")
+                pid = rundir.holder(rd)
+                if pid is not None:  # its process did not stop in time: say so (the next sweep waits for it)
+                    entry["outcome"] = f"stopped; still written by process {pid or '?'}"
+                    print(
+                        f"warning: {rd} is still being written by process {pid or '?'}"
+                        f"{' on ' + _node_name(node) if node.get('node') else ''}; it stops at its next step",
+                        file=sys.stderr,
+                    )
+                _write_trial_file(exp, t, rec)
         save_status()
         raise
     finally:
-        be.close()
+        if not closed:
+            be.close()
     return records
 
 

@@ -22,15 +22,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import __version__, envs, rundir
 from . import checkpoint as ckpt
-from .config import MAX_SEED, RESUME_SAFE, Config, reference_temperature, structural_fields, validate
-from .errors import CheckpointError, ConfigError, EnvError, EnvFailure, NonFiniteError, RunDirError
+from . import envs, rundir
+from ._version import __version__
+from .config import RESUME_SAFE, Config, reference_temperature, structural_fields, validate
+from .errors import CheckpointError, CheckpointMismatch, ConfigError, EnvError, EnvFailure, NonFiniteError, RunDirError
 from .learner import AgentState, Learner
 from .logger import EVAL_COLUMNS, MetricsLogger
 from .provenance import provenance
 from .replay import ReplayBuffer, predicted_nbytes
-from .rundir import default_run_dir, seed_dir, seed_group  # noqa: F401  (api.py uses the last two)
+from .rundir import (  # noqa: F401  (the callers of trainer.read_run_config etc. and api.py use them)
+    default_run_dir,
+    merge_resume_config,
+    parse_seeds,
+    read_run_config,
+    saved_steps,
+    seed_dir,
+    seed_group,
+)
 
 RUN_MARKER = rundir.CONFIG_FILE
 WALL_FILE = rundir.WALL_FILE
@@ -46,18 +55,47 @@ TB_ONLY_METRICS = ("perf/steps_per_sec", "perf/update_share")
 ALPHA_COLLAPSE = 1e-3
 
 
-class Interrupted(Exception):
+class Interrupted(KeyboardInterrupt):
+    """A signal stopped the run after a checkpoint. A KeyboardInterrupt, so that a host that trains from
+    Python (pytest, Jupyter) sees the interrupt it sent as one."""
+
     def __init__(self, signum: int, step: int, abandoned_eval: bool = False):
         self.signum, self.step, self.abandoned_eval = signum, step, abandoned_eval
         super().__init__(f"stopped by signal {signum} at step {step}")
 
 
 class _EnvRaised(Exception):
-    """A user environment raised inside ``reset`` or ``step`` (wrapped so the loop can checkpoint first)."""
+    """A user environment raised inside ``reset`` or ``step`` (wrapped so the loop can checkpoint first), or
+    (``returned`` set) returned what the run cannot store, e.g. an observation of another shape."""
 
-    def __init__(self, call: str, error: BaseException):
-        self.call, self.error = call, error
-        super().__init__(f"{call}: {type(error).__name__}: {error}")
+    def __init__(self, call: str, error: BaseException | None, returned: str | None = None):
+        self.call, self.error, self.returned = call, error, returned
+        super().__init__(f"{call}: {returned}" if returned else f"{call}: {type(error).__name__}: {error}")
+
+
+def _obs_problem(obs, space) -> str | None:
+    """Why ``obs`` cannot be stored as an observation of the flat Box ``space`` (None when it can)."""
+    try:
+        a = np.asarray(obs, np.float32)
+    except (TypeError, ValueError):
+        return (
+            f"an observation of type {type(obs).__name__} that is not an array of numbers, where its "
+            f"observation_space promises shape {tuple(space.shape)} and dtype {space.dtype}"
+        )
+    if a.shape == tuple(space.shape):
+        return None
+    return (
+        f"an observation of shape {tuple(np.shape(obs))} and dtype {np.asarray(obs).dtype}, where its "
+        f"observation_space (and every observation before) has shape {tuple(space.shape)} and dtype {space.dtype}"
+    )
+
+
+def _checked_obs(env, obs, call: str) -> np.ndarray:
+    """``obs`` as float32, or :class:`_EnvRaised` (``returned``) when its shape is not the environment's."""
+    problem = _obs_problem(obs, env.observation_space)
+    if problem is not None:
+        raise _EnvRaised(call, None, returned=problem)
+    return np.asarray(obs, np.float32)
 
 
 # --------------------------------------------------------------------------------------------
@@ -65,52 +103,8 @@ class _EnvRaised(Exception):
 # --------------------------------------------------------------------------------------------
 
 
-def read_run_config(run_dir: Path) -> Config:
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise RunDirError(
-            f"Run directory {run_dir} does not exist. Check the path, or start a new run with "
-            "`maxentdp train --run-dir <dir>` (without --resume)."
-        )
-    path = run_dir / RUN_MARKER
-    try:
-        saved = json.loads(path.read_text())
-        cfg = Config.from_dict(saved["config"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise RunDirError(
-            f"{run_dir} is not a maxentdp run directory ({path.name} is missing or unreadable: "
-            f"{type(e).__name__}). Point --resume at a directory written by `maxentdp train`."
-        ) from None
-    try:
-        validate(cfg)
-    except (ConfigError, TypeError, ValueError) as e:
-        field = getattr(e, "field", None)
-        what = f"an invalid {field} = {getattr(cfg, field)!r}" if field else f"an invalid configuration ({e})"
-        raise RunDirError(
-            f"{path} holds {what}: the file was edited or damaged (no option given on this command "
-            "line is the cause). Restore the value the run was started with (each checkpoint's "
-            "meta.json records the configuration it used), or start a new run."
-        ) from None
-    return cfg
-
-
-def saved_steps(run_dir: Path) -> int:
-    return read_run_config(run_dir).steps
-
-
-def merge_resume_config(saved: Config, overrides: dict) -> Config:
-    """Apply the options given with --resume; refuse changes of anything but the safe ones."""
-    diffs = {k: (getattr(saved, k), v) for k, v in overrides.items() if k != "preset" and getattr(saved, k) != v}
-    refused = {k: d for k, d in diffs.items() if k not in RESUME_SAFE}
-    if refused:
-        lines = "; ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in refused.items())
-        kind = "structural " if any(k in structural_fields() for k in refused) else ""
-        raise RunDirError(
-            f"--resume cannot change {kind}settings of an existing run ({lines}). A resumed run "
-            f"continues the same experiment; only {', '.join(RESUME_SAFE)} may change. Start a new "
-            "run directory for a different configuration."
-        )
-    return dataclasses.replace(saved, **{k: v for k, (_, v) in diffs.items()})
+# read_run_config, saved_steps and merge_resume_config live in ``rundir`` (no JAX: the command line checks a
+# --resume before it imports this module) and are imported above under the same names.
 
 
 def prepare_new_run_dir(run_dir: Path, overwrite: bool) -> list:
@@ -169,6 +163,7 @@ def evaluate(
     for ep in range(episodes):
         episode_seed = 1_000_003 * (seed + 1) + 1009 * (step // max(1, agent.cfg.eval_every)) + ep
         obs, _ = _env_call(env, "reset", seed=int(episode_seed))
+        obs = _checked_obs(env, obs, "reset")
         done, ret, n = False, 0.0, 0
         if on_frame is not None:
             on_frame(env, ep, ret, n)
@@ -177,6 +172,7 @@ def evaluate(
                 return None
             a = np.asarray(agent.act_eval(state, jnp.asarray(obs, jnp.float32), jax.random.fold_in(key, i)))
             obs, r, term, trunc, _ = _env_call(env, "step", a)
+            obs = _checked_obs(env, obs, "step")
             ret += float(r)
             n += 1
             i += 1
@@ -199,14 +195,7 @@ def _env_call(env, call: str, *args, **kw):
 SEED_GROUP_MARKER = rundir.SEEDS_FILE
 
 
-def parse_seeds(seeds) -> list[int]:
-    seeds = [int(s) for s in seeds]
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0 or max(seeds) > MAX_SEED:
-        raise ConfigError(
-            f"Invalid --seeds={','.join(map(str, seeds))}: give distinct integers from 0 to {MAX_SEED}, "
-            "such as --seeds 0,1,2,3,4."
-        )
-    return seeds
+# parse_seeds lives in ``rundir`` (the command line checks --seeds before it imports this module).
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,6 +292,19 @@ def _open_seat(given: Config, run_dir: Path) -> _Seat:
             f"{e}. Nothing was written. Fix the environment; `maxentdp check-env {cfg.env}` tests its "
             "reset and step before a run."
         ) from None
+    problem = _obs_problem(obs, env.observation_space)
+    if problem is not None:
+        env.close()
+        raise EnvError(
+            f"Environment {cfg.env!r} returned {problem} from its first reset(seed={cfg.seed}). Nothing was "
+            f"written. Fix the environment or its observation_space; `maxentdp check-env {cfg.env}` tests "
+            "its reset and step before a run."
+        )
+    try:
+        rundir.check_replay_memory(given, obs_dim, act_dim)
+    except ConfigError:
+        env.close()
+        raise
     eval_env = envs.make_env(cfg.env) if not cfg.video_every else _video().make_render_env(cfg.env)
     return _Seat(
         given,
@@ -317,9 +319,42 @@ def _open_seat(given: Config, run_dir: Path) -> _Seat:
     )
 
 
+def config_contradictions(given: Config, cfg: Config, saved: dict | None) -> list[str]:
+    """What a run's configuration (``given`` as in config.json, ``cfg`` resolved) says against the resolved
+    configuration ``saved`` in a checkpoint's meta.json, one ``"critics = 3 in config.json, 2 in the
+    checkpoint"`` per field that ``--resume`` may not change (a field the checkpoint does not record is not
+    compared; the arrays' shapes are, by :func:`checkpoint.shape_problems`)."""
+    ours, out = cfg.to_dict(), []
+    for k, theirs in (saved or {}).items():
+        if k in RESUME_SAFE or k == "preset" or k not in ours:
+            continue
+        if k == "buffer_size" and given.buffer_size is None:  # follows --steps, which a resume may extend
+            continue
+        if ours[k] != theirs:
+            out.append(f"{k} = {ours[k]!r} in config.json, {theirs!r} in the checkpoint")
+    return out
+
+
+def _contradiction_error(run_dir: Path, step, found: list[str]) -> RunDirError:
+    return RunDirError(
+        f"--resume {run_dir}: its config.json contradicts the checkpoint of step {step} "
+        f"({'; '.join(found[:4])}{'; ...' if len(found) > 4 else ''}). The file was edited, or another run wrote "
+        "into this directory, and a resumed run continues the checkpoint's experiment: restore the "
+        "checkpoint's values in config.json (in both 'config' and 'resolved'; the checkpoint's meta.json "
+        "records them), or start a new run directory for a different configuration. Nothing was written."
+    )
+
+
 def _resume_seat(seat: _Seat, state_template: AgentState, quiet: bool) -> AgentState:
     cfg = seat.cfg
-    meta, state, arrays = ckpt.load_latest(seat.run_dir / rundir.CHECKPOINTS_DIR, state_template)
+    try:
+        meta, state, arrays = ckpt.load_latest(seat.run_dir / rundir.CHECKPOINTS_DIR, state_template)
+    except CheckpointMismatch as e:
+        found = config_contradictions(seat.given, cfg, e.meta.get("config"))
+        raise _contradiction_error(seat.run_dir, e.meta.get("step", "?"), found or e.problems) from None
+    found = config_contradictions(seat.given, cfg, meta.get("config"))
+    if found:
+        raise _contradiction_error(seat.run_dir, meta["step"], found)
     if cfg.steps < meta["host"]["t"]:
         raise ConfigError(
             f"--steps={cfg.steps} is below the step {meta['host']['t']} the run already reached. "
@@ -369,7 +404,7 @@ def _env_transition(s: _Seat, action, t: int) -> tuple:
     """One environment step of one seed, checked, and the reset that follows an episode's end; changes
     nothing of the seed's host state, so that a failing environment leaves the state before the step."""
     next_obs, reward, term, trunc, _ = _env_call(s.env, "step", action)
-    next_obs = np.asarray(next_obs, np.float32)
+    next_obs = _checked_obs(s.env, next_obs, "step")
     if not (np.all(np.isfinite(next_obs)) and math.isfinite(float(reward))):
         what = "observation" if not np.all(np.isfinite(next_obs)) else "reward"
         raise NonFiniteError(
@@ -377,7 +412,7 @@ def _env_transition(s: _Seat, action, t: int) -> tuple:
             "stopped before storing it; fix the environment (or wrap it to sanitise "
             "its outputs). The last good checkpoint remains."
         )
-    reset_obs = np.asarray(_env_call(s.env, "reset")[0], np.float32) if term or trunc else None
+    reset_obs = _checked_obs(s.env, _env_call(s.env, "reset")[0], "reset") if term or trunc else None
     return next_obs, reward, term, trunc, reset_obs
 
 
@@ -403,17 +438,21 @@ def _store_transition(s: _Seat, action, transition: tuple, t: int) -> None:
 
 
 class StopSignals:
-    """SIGINT and SIGTERM while a run trains: recorded, not raised, so that the trainer stops at its next
-    step boundary (or abandons an evaluation) after a checkpoint. Installed in the main thread only (Python
-    delivers signals there); the previous handlers come back on exit."""
+    """SIGINT, SIGTERM and SIGHUP (a closed terminal) while a run trains: recorded, not raised, so that the
+    trainer stops at its next step boundary (or abandons an evaluation) after a checkpoint. A second SIGINT
+    before then raises KeyboardInterrupt at once, without that checkpoint (the older one on disk remains).
+    Installed in the main thread only (Python delivers signals there); the previous handlers come back on
+    exit."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
 
     def __init__(self):
         self.signum: int | None = None
         self._old: dict = {}
 
     def _on_signal(self, signum, frame):
+        if signum == signal.SIGINT and self.signum is not None:
+            raise KeyboardInterrupt
         self.signum = signum
 
     @property
@@ -607,6 +646,8 @@ class Trainer:
                     f"at step {s.resume_step}, without the rows of the steps before."
                 )
             s.logger = MetricsLogger(s.run_dir, columns, s.resume_step)
+            if s.resume_step is not None:
+                rundir.truncate_wall(s.run_dir, s.resume_step)
             if s.cfg.wandb:
                 s.logger.mirror = _tracking().WandbRun(
                     s.cfg,
@@ -717,6 +758,8 @@ class Trainer:
             u1 = time.perf_counter()
             if self.t_learn0 is None:  # steady state is timed from the end of the first (compiling) update
                 self.t_learn0, self.t_learn_steps0, self.first_update_s = u1, t + 1, u1 - u0
+                if self.bar is not None:  # the bar's rate and ETA leave the compilation out
+                    self.bar.unpause()
             else:
                 self.t_update += u1 - u0
 
@@ -884,7 +927,7 @@ class Trainer:
             )
         return summary
 
-    # --- helpers ----------------------------------------------------------------------------------
+    # --- small pieces -----------------------------------------------------------------------------
     def _note_wall(self) -> None:
         """Each seat's training wall time, summed over the processes that trained it (``wall_s``)."""
         now = time.perf_counter() - self.t_start
@@ -916,9 +959,13 @@ class Trainer:
         except (NonFiniteError, CheckpointError) as ce:
             kept = f"no checkpoint could be written ({ce}); the last good one on disk remains"
         who = "" if self.S == 1 else f" (seed {s.cfg.seed})"
+        what = (
+            f"{during} {t + 1}: {e.call}() returned {e.returned}"
+            if e.returned
+            else f"raised {type(e.error).__name__} in {e.call}() {during} {t + 1}: {e.error}"
+        )
         raise EnvFailure(
-            f"The environment {self.cfg.env}{who} raised {type(e.error).__name__} in {e.call}() "
-            f"{during} {t + 1}: {e.error}. The run stopped and {kept}. Fix the environment "
+            f"The environment {self.cfg.env}{who} {what}. The run stopped and {kept}. Fix the environment "
             f"(`maxentdp check-env {self.cfg.env}` tests it), then continue with `maxentdp train "
             f"--resume {self.shown_dir}`."
         ) from None
@@ -969,7 +1016,7 @@ def evaluate_run(
 ) -> dict:
     """Evaluate the newest valid checkpoint of a run with the paper's protocol; ``video``: also render the
     episodes to this MP4 file (the returns are the same)."""
-    cfg = read_run_config(run_dir)
+    cfg = read_run_config(run_dir, "eval")
     if candidates is not None:
         cfg = dataclasses.replace(cfg, eval_candidates=candidates)
     validate(cfg)
@@ -1003,14 +1050,24 @@ def evaluate_run(
             stacklevel=2,
         )
     n = cfg.eval_episodes if episodes is None else episodes
+    if n < 1:  # a run trained with --eval-episodes 0: evaluate the default number of episodes, and say so
+        n = Config().eval_episodes
+        warnings.warn(
+            f"{run_dir} was trained with --eval-episodes 0 (no evaluations); evaluating {n} episodes instead. "
+            "Pass --episodes N to choose.",
+            stacklevel=2,
+        )
     rec = None if video is None else _video().Recorder(None, f"step {meta['step']}  ", total=n)
     try:
         mean, std, length = evaluate(agent, state, env, n, cfg.seed, meta["step"], on_frame=rec)
     except _EnvRaised as e:
+        what = (
+            f"returned {e.returned} from {e.call}()" if e.returned else f"raised {type(e.error).__name__} in {e.call}()"
+        )
         raise EnvFailure(
-            f"The environment {cfg.env} raised {type(e.error).__name__} in {e.call}() during the "
-            f"evaluation: {e.error}. Fix the environment (`maxentdp check-env {cfg.env}` tests "
-            "it)."
+            f"The environment {cfg.env} {what} during the evaluation"
+            + ("" if e.returned else f": {e.error}")
+            + f". Fix the environment (`maxentdp check-env {cfg.env}` tests it)."
         ) from None
     finally:
         env.close()

@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -37,9 +36,11 @@ def _probe(backend: str) -> str | None:
     if not env["PYOPENGL_PLATFORM"]:
         env.pop("PYOPENGL_PLATFORM")
     try:
-        with warnings.catch_warnings():  # JAX warns about any fork; this child execs at once
-            warnings.simplefilter("ignore", RuntimeWarning)
-            r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+        # close_fds=False lets subprocess start the child with posix_spawn instead of forking this (multithreaded,
+        # JAX) process; Python opens its own files close-on-exec, so the child inherits nothing it should not.
+        r = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120, close_fds=False
+        )
     except (OSError, subprocess.SubprocessError) as e:
         return f"{type(e).__name__}: {e}"
     if r.returncode == 0:
@@ -83,6 +84,12 @@ def check_output(path) -> Path:
         raise ConfigError(f"Invalid --video={str(path)!r}: videos are written as MP4. Give a path ending in .mp4.")
     if p.is_dir():
         raise ConfigError(f"Invalid --video={str(path)!r}: it is a directory. Give the path of an .mp4 file.")
+    above = next((d for d in p.parents if d.exists()), None)
+    if above is not None and not above.is_dir():
+        raise ConfigError(
+            f"Invalid --video={str(path)!r}: {above} is a file, so no video can be written below it. Give the "
+            "path of an .mp4 file in a directory."
+        )
     return p
 
 
@@ -117,8 +124,8 @@ def make_render_env(env_id: str, width: int = WIDTH, height: int = HEIGHT):
         raise RenderError(
             f"Environment {env_id!r} could not render a frame off-screen ({type(e).__name__}: "
             f"{e}). MuJoCo tasks render through EGL or OSMesa (set MUJOCO_GL=egl or osmesa); other "
-            "environments need their own renderer (Gymnasium's classic-control tasks: `pip install "
-            "'gymnasium[classic-control]'`). Nothing was written."
+            "environments need their own renderer (Gymnasium's classic-control tasks such as Pendulum-v1 "
+            "render through pygame: `pip install 'maxentdp[classic]'`). Nothing was written."
         ) from None
     if not (isinstance(frame, np.ndarray) and frame.ndim == 3 and frame.shape[-1] == 3):
         env.close()

@@ -199,3 +199,28 @@ class WideAction(_Good):
 
 for _cls in (RaisingReset, BrokenReset, WideAction):
     gym.register(f"{_cls.__name__}-v0", entry_point=_cls, max_episode_steps=None)
+
+
+class ShapeShift(_Good):
+    """From its 121st step in all, observations have shape (4,) instead of the (3,) of its space."""
+
+    total = 0
+
+    def step(self, action):
+        self.total += 1
+        o, r, term, trunc, info = super().step(action)
+        return (np.r_[o, 0.0].astype(np.float64) if self.total > 120 else o), r, term, trunc, info
+
+
+gym.register("ShapeShift-v0", entry_point=ShapeShift, max_episode_steps=None)
+
+
+class WrongShapeReset(_Good):
+    """Its very first reset() returns shape (4,) against its (3,) space."""
+
+    def reset(self, *, seed=None, options=None):
+        o, info = super().reset(seed=seed)
+        return np.r_[o, 0.0].astype(np.float32), info
+
+
+gym.register("WrongShapeReset-v0", entry_point=WrongShapeReset, max_episode_steps=None)

@@ -29,15 +29,23 @@ class DiffusionPolicy:
         c = self.cfg
         return nets.noise_init(key, self.obs_dim, self.act_dim, c.actor_hidden, c.time_hidden, c.fourier_features)
 
-    def sample(self, params, obs, key):
-        """a ~ pi(.|s) by DDPM with x0 clipping. obs (B, S) -> (B, d)."""
+    def _eps_fn(self, params, obs):
+        """The noise network at the sampler's grid step i: (x, i) -> eps, the state and time parts computed once."""
         T, d = self.cfg.diffusion_steps, self.act_dim
         h_obs = nets.noise_obs_features(params, obs, d)  # (B, H)
         h_t = nets.noise_time_features(params, dfn.sampler_logsnr(T), d)  # (T, H)
-        return dfn.ddpm_sample(lambda x, i: nets.noise_head(params, h_obs + h_t[i], x), key, (*obs.shape[:-1], d), T)
+        return lambda x, i: nets.noise_head(params, h_obs + h_t[i], x)
+
+    def sample(self, params, obs, key):
+        """a ~ pi(.|s) by DDPM with x0 clipping, or deterministic DDIM (``--sampler ddim``). obs (B, S) -> (B, d)."""
+        T, shape = self.cfg.diffusion_steps, (*obs.shape[:-1], self.act_dim)
+        if self.cfg.sampler == "ddim":
+            return dfn.ddim_sample(self._eps_fn(params, obs), key, shape, T, with_logp=False)[0]
+        return dfn.ddpm_sample(self._eps_fn(params, obs), key, shape, T)
 
     def log_prob(self, params, obs, a, key):
-        """log pi(a|s) by the paper's Eq. 7. obs (B, S), a (B, d) -> (B,).
+        """log pi(a|s) of given actions by the paper's Eq. 7 (``--logprob-rule exact`` applies to the sampler's own
+        samples, :meth:`sample_logp`; given actions fall back to the midpoint rule). obs (B, S), a (B, d) -> (B,).
 
         The observation part of the first layer is computed once and the time part once per grid step;
         the blocked layout runs the grid steps one at a time (the (B*N, H) activations stay in cache).
@@ -48,12 +56,16 @@ class DiffusionPolicy:
         def eps_fn(a_t, logsnr):  # (B, N, d), ()
             return nets.noise_head(params, h_obs + nets.noise_time_features(params, logsnr, d), a_t)
 
-        return dfn.log_prob(
-            eps_fn, key, a, c.logprob_samples, c.logprob_steps, c.logprob_rule, map_steps=self.chunk_logprob
-        )
+        rule = "midpoint" if c.logprob_rule == "exact" else c.logprob_rule
+        return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, rule, map_steps=self.chunk_logprob)
 
     def sample_logp(self, params, obs, key, logp_key):
-        """a ~ pi(.|s) by the sampler and log pi(a|s) by Eq. 7 with ``logp_key``."""
+        """a ~ pi(.|s) by the sampler and log pi(a|s): by Eq. 7 with ``logp_key``, or with ``--logprob-rule exact``
+        the DDIM sampler's exact density of its own sample (``diffusion.ddim_sample``)."""
+        if self.cfg.logprob_rule == "exact":
+            shape = (*obs.shape[:-1], self.act_dim)
+            a, logp, _ = dfn.ddim_sample(self._eps_fn(params, obs), key, shape, self.cfg.diffusion_steps)
+            return a, logp
         a = self.sample(params, obs, key)
         return a, self.log_prob(params, obs, a, logp_key)
 

@@ -1,4 +1,4 @@
-"""``maxentdp report``: Table 1 and Figures 1-3 of the seed report from a tree of run directories.
+"""``maxentdp report``: Table 1 and Figures 1-3 of the extension study from a tree of run directories.
 
 The package's parts: :mod:`.runs` reads the run directories, :mod:`.stats` computes the IQM, its bootstrap CI
 and mean curves, :mod:`.tables` writes the tables, :mod:`.figures` draws the figures; this module writes the
@@ -12,7 +12,7 @@ import datetime
 from pathlib import Path
 from typing import Optional
 
-from .. import __version__
+from .._version import __version__
 from ..errors import ConfigError, RunDirError
 from .figures import FIGURES, figure_alpha_rnd, figure_learning_curves, figure_ucb
 from .runs import (
@@ -76,6 +76,10 @@ OUR_FILES = (
 )
 
 
+#: The most bootstrap resamples --bootstrap takes (its arrays are resamples x seeds floats).
+MAX_BOOTSTRAP = 1_000_000
+
+
 def _check_out_dir(out_dir: Path) -> None:
     if out_dir.exists() and not out_dir.is_dir():
         raise RunDirError(
@@ -103,10 +107,11 @@ def _check_inputs(runs_dir: Optional[Path], final_evals: int, n_bootstrap: int, 
             f"Invalid --final-evals={final_evals}: the final return averages the last K "
             "evaluations of each run, so use K >= 1 (1 = the evaluation at the run's last step)."
         )
-    if int(n_bootstrap) < 100:
+    if int(n_bootstrap) < 100 or int(n_bootstrap) > MAX_BOOTSTRAP:
         raise ConfigError(
-            f"Invalid --bootstrap={n_bootstrap}: the IQM confidence interval needs at least 100 "
-            "bootstrap resamples (default 2000)."
+            f"Invalid --bootstrap={n_bootstrap}: the IQM confidence interval needs from 100 to "
+            f"{MAX_BOOTSTRAP:,} bootstrap resamples (default 2000; beyond {MAX_BOOTSTRAP:,} the interval no "
+            "longer changes, while the memory and time grow with the count)."
         )
     if runs_dir is None:
         if not evaluations:
@@ -184,23 +189,7 @@ def _notes(runs: list[Run], groups, superseded=()) -> list[str]:
     out += [f"- `{r.rel}`: last evaluation at step {r.last_step} of {r.steps}" for r in inc] or ["None."]
     out += ["", "## Skipped runs", ""]
     out += [f"- `{r.rel}`: {r.skip}" for r in runs if r.skip is not None] or ["None."]
-    dups = []
-    for (task, variant), rs in groups.items():
-        seeds = [r.seed for r in rs]
-        for s in sorted({s for s in seeds if seeds.count(s) > 1}, key=str):
-            dups.append(
-                f"- {task} / {variant_label(variant)} seed {s}: " + ", ".join(f"`{r.rel}`" for r in rs if r.seed == s)
-            )
-    if dups:
-        out += [
-            "",
-            "## Repeated seeds",
-            "",
-            "These runs share task, variant and seed; each is counted as a separate seed in the table.",
-            "",
-        ]
-        out += dups
-    return out + [""]
+    return out + [""]  # (a task, variant and seed found twice is counted once: see "Superseded copies")
 
 
 def build_report(
@@ -236,6 +225,16 @@ def build_report(
             "config.json (and metrics.csv) written by `maxentdp train`. Point RUNS_DIR at a "
             "directory containing such run directories at any depth, e.g. the --runs-dir of a "
             "sweep (laid out as <experiment>/<EnvId>/<variant>/seed<k>/)."
+        )
+    if not any(r.skip is None for r in runs):
+        skipped = [r for r in runs if r.skip is not None]
+        raise RunDirError(
+            f"Nothing to report: none of the {len(skipped)} run directories found under {runs_dir} can be "
+            "used ("
+            + "; ".join(f"{r.rel}: {r.skip}" for r in skipped[:3])
+            + ("; ..." if len(skipped) > 3 else "")
+            + "). Nothing was written. Point RUNS_DIR at run directories that `maxentdp train` has evaluated "
+            "at least once."
         )
     _check_out_dir(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -360,5 +359,10 @@ def cli_report(args) -> int:
     if thresholds:
         print(res["threshold_md"])
     skipped = f", {len(res['skipped'])} skipped (listed in the report)" if res["skipped"] else ""
+    if res["superseded"]:
+        skipped += (
+            f", {len(res['superseded'])} further copies of a task, variant and seed counted once (listed in the "
+            "report as superseded)"
+        )
     print(f"{res['runs']} runs{skipped}; report written to {res['report']}")
     return 0

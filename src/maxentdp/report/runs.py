@@ -24,7 +24,7 @@ ALPHA_COL = "temperature/alpha_ratio"
 RND_COL = "explore/rnd_bonus"
 UCB_COL = "explore/ucb_bonus"
 
-# The seed report's order of tasks and variants (table rows and figure legends).
+# The extension study's order of tasks and variants (table rows and figure legends).
 TASK_ORDER = ("HalfCheetah", "Swimmer", "Hopper", "Walker2d", "Ant", "Humanoid")
 VARIANT_ORDER = (
     "vanilla",
@@ -91,7 +91,7 @@ def variant_label(variant: str) -> str:
 
 
 def variant_key(variant: str) -> tuple:
-    """Sort key of a variant: the seed report's order, then the others by name."""
+    """Sort key of a variant: the extension study's order, then the others by name."""
     return (VARIANT_ORDER.index(variant), "") if variant in VARIANT_ORDER else (len(VARIANT_ORDER), variant)
 
 
@@ -283,28 +283,25 @@ def load_evaluations_csv(path, option: str = "--evaluations") -> list[Run]:
 
 
 def merge_runs(dir_runs: list[Run], csv_runs: list[Run]) -> tuple[list[Run], list[tuple[Run, Run]]]:
-    """Run directories and evaluations-CSV runs as one list, with each (env, variant, seed) that a CSV has
-    counted once: the copy whose last evaluation is latest wins (a run directory on a tie, then the earlier
-    file), so an old record never hides newer progress and a restarted run never hides a finished record.
-    Run directories that no CSV shares a key with are kept as they are (repeated seeds among them are
-    reported as before). Returns (runs, [(superseded, kept), ...])."""
+    """Run directories and evaluations-CSV runs as one list, with each (env, variant, seed) counted once: the
+    copy whose last evaluation is latest wins (a run directory on a tie, then the first in path order, then
+    the earlier file), so an old record never hides newer progress and a restarted run never hides a
+    finished record. Two run directories of one task, variant and seed (a copied directory, a rerun) are not
+    two independent seeds either: the same rule keeps one. Returns (runs, [(superseded, kept), ...])."""
     usable = [r for r in dir_runs if r.skip is None]
     by_key: dict[tuple, list[Run]] = {}
     for r in usable + csv_runs:
         by_key.setdefault((r.env, r.variant, r.seed), []).append(r)
     dropped: list[tuple[Run, Run]] = []
     for rs in by_key.values():
-        if all(r.source == "dir" for r in rs):
-            continue
-        best = max(rs, key=lambda r: r.last_step)  # the first of the latest: dirs come before CSVs
-        keep = [r for r in rs if r.source == "dir"] if best.source == "dir" else [best]
-        dropped += [(r, best) for r in rs if not any(r is k for k in keep)]
+        best = max(rs, key=lambda r: r.last_step)  # the first of the latest: dirs (in path order) before CSVs
+        dropped += [(r, best) for r in rs if r is not best]
     gone = {id(r) for r, _ in dropped}
     return [r for r in dir_runs + csv_runs if id(r) not in gone], dropped
 
 
 def group_runs(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
-    """Usable runs by (task, variant), in the seed report's order."""
+    """Usable runs by (task, variant), in the extension study's order."""
     groups: dict[tuple[str, str], list[Run]] = {}
     for r in runs:
         if r.skip is None:

@@ -15,10 +15,10 @@ from ..errors import ConfigError
 from .runs import EVAL_COL, Run, variant_label
 from .stats import NAN, iqm, iqm_ci
 
-#: The seed report's final returns (data/paper.toml): mean (std) over seeds at SEED_STEPS steps on MuJoCo -v3,
+#: The extension study's final returns (data/paper.toml): mean (std) over seeds at SEED_STEPS steps on MuJoCo -v3,
 #: keyed by (environment name without version, variant). The UCB rows report no std (None).
 SEED_RESULTS: dict[tuple[str, str], tuple[float, Optional[float]]] = paper.seed_table1()
-#: The seed report's budget: its numbers are shown only beside runs configured for this many steps.
+#: The extension study's budget: its numbers are shown only beside runs configured for this many steps.
 SEED_STEPS = paper.seed_table1_steps()
 
 DASH = "–"
@@ -31,7 +31,7 @@ def table_rows(groups: dict[tuple[str, str], list[Run]], final_evals: int = 1, n
     for (task, variant), runs in groups.items():
         x = np.array([r.final(final_evals) for r in runs])
         seed_mean, seed_std = SEED_RESULTS.get((env_base_name(task), variant), (NAN, NAN))
-        if max(r.steps for r in runs) != SEED_STEPS:  # another budget: the seed's number compares nothing
+        if max(r.steps for r in runs) != SEED_STEPS:  # another budget: the study's number compares nothing
             seed_mean, seed_std = NAN, NAN
         seed_std = NAN if seed_std is None else seed_std
         mean = float(np.mean(x))
@@ -73,8 +73,8 @@ def table_caption(final_evals: int, n_bootstrap: int) -> str:
         f"**Table 1.** Final evaluation return per task and variant. A run's *final* return is the mean of "
         f"`eval/return_mean` over {last}; the table gives the mean (sample std, ddof = 1) of the final "
         f"returns over the n seeds and their IQM (interquartile mean, the 25%-trimmed mean) with a 95% "
-        f'percentile-bootstrap CI over seeds ({n_bootstrap} resamples). "Seed report" is the seed '
-        f"report's mean (std) on MuJoCo -v3 at 1e6 steps (no std was reported for UCB), shown only for runs "
+        f'percentile-bootstrap CI over seeds ({n_bootstrap} resamples). "Extension study" is the extension '
+        f"study's mean (std) on MuJoCo -v3 at 1e6 steps (no std was reported for UCB), shown only for runs "
         f"configured for 1e6 steps (– otherwise); it was run on -v3 environments, so differences at other "
         f"environment versions are not like-for-like. {INCOMPLETE_MARK} = at least one seed stopped before its "
         f"configured steps (see the notes below the table)."
@@ -85,7 +85,7 @@ def table_markdown(rows: list[dict], final_evals: int, n_bootstrap: int) -> str:
     lines = [
         table_caption(final_evals, n_bootstrap),
         "",
-        "| Task | Variant | n | Final mean (std) | IQM [95% CI] | Seed report (-v3, 1e6) | Ours − seed |",
+        "| Task | Variant | n | Final mean (std) | IQM [95% CI] | Extension study (-v3, 1e6) | Ours − study |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
     notes = []

@@ -1,0 +1,58 @@
+"""What CrossQ's critics and the exact DDIM log-density cost per update, against `lite`, in one process.
+
+    python benchmarks/critic_cost.py --env Hopper-v5 [--updates 20] [--json]
+
+Times one update (median of ``--updates`` after the compiling one, interleaved with the float32 matmul reference
+of ``update_step.py``) for each configuration below and prints ``update_ms``, its ratio to the reference product
+and its ratio to ``lite``'s update measured in the same run (these machines are shared and noisy: only ratios
+measured side by side compare). The configurations:
+
+* ``lite`` (MaxEntDP) and ``lite --algo sac``: the references;
+* ``crossq --algo sac`` with critic widths 256, 512 and 1024 (the preset's);
+* ``crossq`` (MaxEntDP: QNE's K candidates through the critics) with widths 256, 512 and 1024;
+* ``lite --sampler ddim --logprob-rule exact``: the exact log-density in place of Eq. 7's estimate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from update_step import bench_env
+
+CONFIGS = [
+    ("lite", "lite", {}),
+    ("lite sac", "lite", {"algo": "sac"}),
+    *[(f"crossq sac {w}", "crossq", {"algo": "sac", "critic_hidden": (w, w)}) for w in (256, 512, 1024)],
+    *[(f"crossq maxentdp {w}", "crossq", {"critic_hidden": (w, w)}) for w in (256, 512, 1024)],
+    ("lite ddim exact", "lite", {"sampler": "ddim", "logprob_rule": "exact"}),
+]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--updates", type=int, default=20)
+    p.add_argument("--only", action="append", default=None, help="names of CONFIGS to time (default: all)")
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args()
+    rows = []
+    print(f"{'configuration':22s} {'update_ms':>10s} {'matmul_ms':>9s} {'ratio':>6s} {'x lite':>7s}")
+    lite = None
+    for name, preset, over in CONFIGS:
+        if a.only and name not in a.only and name != "lite":
+            continue
+        r = bench_env(a.env, preset, a.updates, over)
+        r["name"] = name
+        lite = r["ratio"] if name == "lite" else lite
+        r["vs_lite"] = round(r["ratio"] / lite, 3)
+        rows.append(r)
+        print(
+            f"{name:22s} {r['update_ms']:10.2f} {r['matmul_ms']:9.2f} {r['ratio']:6.3f} {r['vs_lite']:7.2f}", flush=True
+        )
+    if a.json:
+        print(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()

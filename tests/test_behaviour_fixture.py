@@ -1,0 +1,79 @@
+"""The faithful configurations compute what they computed when their records were made.
+
+``tests/fixtures/behaviour/`` holds the ``metrics.csv`` of three short Pendulum-v1 runs (``paper``, ``lite`` and
+``lite`` with ``--algo sac``) and the machine and JAX version that wrote them. Every new option is opt-in, so these
+runs must come out byte for byte the same. XLA compiles for the CPU it runs on, so on another CPU model or JAX
+version the floats may differ in their last bits: there every text cell must still match and every number agree
+to 1e-3 relative.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import platform
+from pathlib import Path
+
+import jax
+import jaxlib
+import pytest
+
+from maxentdp import cli
+
+FIXTURES = Path(__file__).parent / "fixtures" / "behaviour"
+COMMON = ["--env", "Pendulum-v1", "--batch-size", "32", "--eval-episodes", "1", "--seed", "3"]
+SHORT = ["--steps", "400", "--start-steps", "200", "--eval-every", "200", "--log-every", "50"]
+CASES = {
+    "lite": ["--preset", "lite", *SHORT, "--checkpoint-every", "400", "--eval-candidates", "2"],
+    "paper": [
+        *("--preset", "paper", "--steps", "260", "--start-steps", "200", "--eval-every", "260"),
+        *("--log-every", "20", "--checkpoint-every", "260", "--eval-candidates", "2"),
+    ],
+    "sac": ["--preset", "lite", "--algo", "sac", *SHORT, "--checkpoint-every", "400"],
+}
+
+
+def machine() -> dict:
+    cpu = next((ln.split(":", 1)[1].strip() for ln in _cpuinfo() if ln.startswith("model name")), "")
+    return {"cpu": cpu, "machine": platform.machine(), "jax": jax.__version__, "jaxlib": jaxlib.__version__}
+
+
+def _cpuinfo() -> list[str]:
+    try:
+        return Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return []
+
+
+def _rows(text: str) -> list[list[str]]:
+    return list(csv.reader(io.StringIO(text)))
+
+
+def _close(a: str, b: str) -> bool:
+    try:
+        x, y = float(a), float(b)
+    except ValueError:
+        return a == b
+    if math.isnan(x) or math.isnan(y):
+        return math.isnan(x) and math.isnan(y)
+    return math.isclose(x, y, rel_tol=1e-3, abs_tol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_faithful_configurations_reproduce_their_recorded_metrics(name, tmp_path):
+    run = tmp_path / name
+    assert cli.main(["train", *COMMON, *CASES[name], "--run-dir", str(run)]) == 0
+    got, want = (run / "metrics.csv").read_text(), (FIXTURES / f"{name}.metrics.csv").read_text()
+    recorded = json.loads((FIXTURES / "recorded.json").read_text())
+    if machine() == recorded["machine"]:
+        assert got == want, f"{name}: metrics.csv differs from the recorded one on the machine that recorded it"
+        return
+    g, w = _rows(got), _rows(want)
+    assert g[0] == w[0] and len(g) == len(w)
+    bad = [
+        (i, j, a, b) for i, (rg, rw) in enumerate(zip(g, w)) for j, (a, b) in enumerate(zip(rg, rw)) if not _close(a, b)
+    ]
+    assert not bad, f"{name}: cells differ beyond 1e-3 (row, column, got, recorded): {bad[:5]}"

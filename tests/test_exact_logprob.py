@@ -1,0 +1,133 @@
+"""The DDIM sampler's exact log-density (``--sampler ddim --logprob-rule exact``) against closed forms."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from maxentdp import diffusion as dfn
+from maxentdp.config import ConfigError, make_config, validate
+from maxentdp.learner import Learner
+
+MU = np.array([0.2, -0.2])
+SIGMA = np.array([0.15, 0.2])
+
+
+def gaussian_eps(T):
+    """The exact denoiser of N(MU, diag SIGMA^2): E[eps | x_t] = sqrt(1-ab) (x - sqrt(ab) MU) / (ab SIGMA^2 + 1-ab)."""
+    ab = dfn.sampler_grid(T)[1]
+
+    def eps(x, i):
+        a = ab[i]
+        return jnp.sqrt(1 - a) * (x - jnp.sqrt(a) * MU) / (a * SIGMA**2 + 1 - a)
+
+    return eps
+
+
+def test_gaussian_policy_with_its_exact_denoiser_has_the_true_entropy():
+    """At T = 100 steps DDIM's output is within 0.1 nats of the Gaussian (measured: 0.07 nats narrower; at T = 20,
+    0.36 nats narrower -- DDIM is a first-order solver, docs/algorithm.md §6b). The density stays exact for the
+    sampler's own output at any T (next test)."""
+    T = 100
+    a, logp, clipped = dfn.ddim_sample(gaussian_eps(T), jax.random.PRNGKey(0), (4000, 2), T)
+    true_entropy = float(np.sum(0.5 * np.log(2 * math.pi * math.e * SIGMA**2)))
+    assert float(clipped.mean()) < 0.005  # 4 standard deviations inside the bounds
+    assert float(-logp.mean()) == pytest.approx(true_entropy, abs=0.1)
+    np.testing.assert_allclose(np.asarray(a).mean(0), MU, atol=0.02)
+    np.testing.assert_allclose(np.asarray(a).std(0), SIGMA, rtol=0.06)
+
+
+def test_exact_density_is_the_density_of_the_linear_map_it_computes():
+    """With a linear denoiser every DDIM step is x -> A_i x + c_i, so the output is N(c, A^2) exactly: the
+    returned log pi must be that Gaussian's log-density at each returned sample (computed here in float64)."""
+    T = 12
+    ab_prev, ab = (np.asarray(v, np.float64) for v in dfn.sampler_grid(T))
+    A, c = np.ones(2), np.zeros(2)
+    for i in range(T - 1, -1, -1):
+        a, ap = ab[i], ab_prev[i]
+        k = np.sqrt(1 - a) / (a * SIGMA**2 + 1 - a)  # eps = k (x - sqrt(a) MU)
+        slope = np.sqrt(ap) * (1 - np.sqrt(1 - a) * k) / np.sqrt(a) + np.sqrt(1 - ap) * k
+        shift = (np.sqrt(ap) * np.sqrt(1 - a) / np.sqrt(a) - np.sqrt(1 - ap)) * k * np.sqrt(a) * MU
+        A, c = slope * A, slope * c + shift
+    a, logp, _ = dfn.ddim_sample(gaussian_eps(T), jax.random.PRNGKey(1), (50, 2), T)
+    x = np.asarray(a, np.float64)
+    want = np.sum(-0.5 * ((x - c) / A) ** 2 - np.log(np.abs(A)) - 0.5 * math.log(2 * math.pi), axis=-1)
+    np.testing.assert_allclose(np.asarray(logp), want, rtol=1e-4, atol=1e-3)
+
+
+def test_exact_density_equals_the_jacobian_of_the_whole_sampler_for_a_nonlinear_network():
+    """For a nonlinear noise network the step-by-step change of variables equals log N(z) - log|det dA/dz| of the
+    whole map z -> a, differentiated at once (an independent computation of the same quantity)."""
+    d, T = 3, 6
+    w1 = jax.random.normal(jax.random.PRNGKey(2), (d + 1, 16)) * 0.7
+    w2 = jax.random.normal(jax.random.PRNGKey(3), (16, d)) * 0.3
+    lsnr = dfn.sampler_logsnr(T)
+
+    def eps(x, i):
+        h = jnp.tanh(jnp.concatenate([x, jnp.broadcast_to(lsnr[i] / 10, x.shape[:-1] + (1,))], -1) @ w1)
+        return h @ w2 + 0.5 * x
+
+    key = jax.random.PRNGKey(4)
+    a, logp, clipped = dfn.ddim_sample(eps, key, (5, d), T)
+    z = jax.random.normal(key, (5, d))  # the sampler's starting noise, redrawn from the same key
+
+    def whole(z1):  # one state's map z -> unclipped output, by the same steps without Jacobians
+        ab_prev, ab = dfn.sampler_grid(T)
+        x = z1
+        for i in range(T - 1, -1, -1):
+            e = eps(x[None], i)[0]
+            x = jnp.sqrt(ab_prev[i]) * (x - jnp.sqrt(1 - ab[i]) * e) / jnp.sqrt(ab[i]) + jnp.sqrt(1 - ab_prev[i]) * e
+        return x
+
+    from maxentdp import rng
+
+    z = rng.normal(key, (5, d))
+    outs = jax.vmap(whole)(z)
+    np.testing.assert_allclose(np.asarray(jnp.clip(outs, -1, 1)), np.asarray(a), rtol=1e-5, atol=1e-5)
+    ref = jax.vmap(
+        lambda z1: -0.5 * z1 @ z1 - 0.5 * d * math.log(2 * math.pi) - jnp.linalg.slogdet(jax.jacfwd(whole)(z1))[1]
+    )(z)
+    np.testing.assert_allclose(np.asarray(logp), np.asarray(ref), rtol=1e-4, atol=1e-4)
+    assert clipped.shape == (5,)
+
+
+def test_exact_rule_needs_the_ddim_sampler():
+    with pytest.raises(ConfigError, match="logprob-rule"):
+        validate(make_config("paper", logprob_rule="exact"))
+    validate(make_config("paper", logprob_rule="exact", sampler="ddim"))
+
+
+def test_learner_trains_with_the_exact_rule_and_samples_what_it_scores():
+    cfg = make_config(
+        "paper",
+        env="Pendulum-v1",
+        batch_size=8,
+        actor_hidden=(16, 16),
+        time_hidden=(8, 8),
+        fourier_features=8,
+        critic_hidden=(16, 16),
+        qne_candidates=4,
+        diffusion_steps=4,
+        sampler="ddim",
+        logprob_rule="exact",
+    )
+    agent = Learner(cfg, 3, 1)
+    st = agent.init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8, 3))
+    k = jax.random.PRNGKey(2)
+    a, logp = agent.policy.sample_logp(st.actor, obs, k, k)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(agent.policy.sample(st.actor, obs, k)))
+    assert logp.shape == (8,) and bool(jnp.all(jnp.isfinite(logp)))
+    batch = {
+        "obs": obs,
+        "action": jnp.tanh(obs[:, :1]),
+        "reward": obs[:, 0],
+        "next_obs": obs[::-1],
+        "terminated": jnp.zeros(8),
+    }
+    _, m = agent.update(st, batch)
+    assert bool(m["ok"]) and float(m["train/logp_next"]) == pytest.approx(float(logp[::-1].mean()), abs=5.0)
