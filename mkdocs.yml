@@ -76,5 +76,6 @@ nav:
       - Whole training and memory: results/train-speed.md
       - Several seeds in one process: results/multi-seed.md
       - Matrix-product precision: results/precision.md
+      - CrossQ critics and the exact DDIM density: results/crossq.md
       - The test suite: results/test-suite.md
   - Development: development.md

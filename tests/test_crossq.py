@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import TINY_NETS
 from maxentdp import checkpoint
 from maxentdp import networks as nets
 from maxentdp.config import ConfigError, make_config, validate
@@ -107,20 +108,7 @@ def test_training_mode_with_the_batch_statistics_equals_inference_mode():
 
 
 def tiny(**kw):
-    base = dict(
-        env="Pendulum-v1",
-        batch_size=16,
-        critic_style="crossq",
-        critic_hidden=(32, 32),
-        actor_hidden=(16, 16),
-        time_hidden=(8, 8),
-        fourier_features=8,
-        qne_candidates=4,
-        logprob_samples=2,
-        logprob_steps=3,
-        diffusion_steps=3,
-    )
-    return make_config("paper", **{**base, **kw})
+    return make_config("paper", **{**TINY_NETS, "env": "Pendulum-v1", "critic_style": "crossq", **kw})
 
 
 def batch(key=0, B=16, S=3, d=1):

@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import TINY_NETS
 from maxentdp import diffusion as dfn
+from maxentdp import rng
 from maxentdp.config import ConfigError, make_config, validate
 from maxentdp.learner import Learner
 
@@ -73,7 +75,6 @@ def test_exact_density_equals_the_jacobian_of_the_whole_sampler_for_a_nonlinear_
 
     key = jax.random.PRNGKey(4)
     a, logp, clipped = dfn.ddim_sample(eps, key, (5, d), T)
-    z = jax.random.normal(key, (5, d))  # the sampler's starting noise, redrawn from the same key
 
     def whole(z1):  # one state's map z -> unclipped output, by the same steps without Jacobians
         ab_prev, ab = dfn.sampler_grid(T)
@@ -83,9 +84,7 @@ def test_exact_density_equals_the_jacobian_of_the_whole_sampler_for_a_nonlinear_
             x = jnp.sqrt(ab_prev[i]) * (x - jnp.sqrt(1 - ab[i]) * e) / jnp.sqrt(ab[i]) + jnp.sqrt(1 - ab_prev[i]) * e
         return x
 
-    from maxentdp import rng
-
-    z = rng.normal(key, (5, d))
+    z = rng.normal(key, (5, d))  # the sampler's starting noise, redrawn from the same key
     outs = jax.vmap(whole)(z)
     np.testing.assert_allclose(np.asarray(jnp.clip(outs, -1, 1)), np.asarray(a), rtol=1e-5, atol=1e-5)
     ref = jax.vmap(
@@ -104,14 +103,7 @@ def test_exact_rule_needs_the_ddim_sampler():
 def test_learner_trains_with_the_exact_rule_and_samples_what_it_scores():
     cfg = make_config(
         "paper",
-        env="Pendulum-v1",
-        batch_size=8,
-        actor_hidden=(16, 16),
-        time_hidden=(8, 8),
-        fourier_features=8,
-        critic_hidden=(16, 16),
-        qne_candidates=4,
-        diffusion_steps=4,
+        **{**TINY_NETS, "env": "Pendulum-v1", "batch_size": 8, "diffusion_steps": 4},
         sampler="ddim",
         logprob_rule="exact",
     )

@@ -43,7 +43,14 @@ def test_seed_table1_is_the_seed_grid():
 
 
 def test_sac_baseline_and_every_shipped_file_loads():
-    assert set(experiments.shipped()) == {"seed-table1", "quick", "sac-baseline", "mujoco-100k", "mujoco-100k-causes"}
+    assert set(experiments.shipped()) == {
+        "seed-table1",
+        "quick",
+        "sac-baseline",
+        "mujoco-100k",
+        "mujoco-100k-causes",
+        "multigoal",
+    }
     exp = experiments.load("sac-baseline")
     assert len(exp.trials) == 6 * 3 * 5
     sac = [t for t in exp.trials if t.variant == "sac-vanilla"]
