@@ -27,6 +27,8 @@ if shutil.which("ray") is None:
     pytest.skip("needs Ray (`pip install 'maxentdp[ray]'`)", allow_module_level=True)
 
 STEPS = 600
+GUARD_S = 1200  # waits are bounded by this only to end a hang: on a machine loaded 10x past its cores, 4 tiny
+# trials on 2 nodes took over 600 s
 NOTICE_S = 30.0  # a lost node's trial is recorded within this long (docs/cluster.md: seconds for a raylet crash)
 TINY = f"""
 steps = {STEPS}
@@ -99,8 +101,8 @@ def with_descendants(roots: set[int], procs: dict) -> set[int]:
     return found
 
 
-def kill_all(pids: set[int], grace: float = 3.0) -> None:
-    for sig in (signal.SIGTERM, signal.SIGKILL):
+def kill_all(pids: set[int], grace: float = 3.0, signals=(signal.SIGTERM, signal.SIGKILL)) -> None:
+    for sig in signals:
         for pid in pids:
             try:
                 os.kill(pid, sig)
@@ -201,7 +203,7 @@ class Cluster:
         pid = self.raylet(self.nodes[name]["port"])[0]
         ip = self.nodes[name]["ip"]
         others = {p for p, (_, cmd) in procs.items() if str(self.temp) in cmd and f"--node-ip-address={ip} " in cmd}
-        kill_all(with_descendants({pid} | others, procs), grace=1.0)
+        kill_all(with_descendants({pid} | others, procs), grace=1.0, signals=(signal.SIGKILL,))
 
     def teardown(self) -> None:
         procs = processes()
@@ -238,7 +240,7 @@ def reference(tmp_path_factory):
     """The experiment's 4 trials run by `--backend local`: {trial key: metrics.csv bytes}."""
     tmp = tmp_path_factory.mktemp("local")
     exp, runs = write_experiment(tmp), tmp / "runs"
-    r = subprocess.run(sweep_cmd(exp, runs, "--parallel", "2"), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(sweep_cmd(exp, runs, "--parallel", "2"), capture_output=True, text=True, timeout=GUARD_S)
     assert r.returncode == 0, r.stderr
     return {k: (runs / "tiny" / k.replace("/", os.sep) / "metrics.csv").read_bytes() for k in KEYS}
 
@@ -285,9 +287,10 @@ def ended_at(entry) -> float:
 
 
 @pytest.mark.slow  # a Ray cluster of two nodes and real trial processes
+@pytest.mark.cluster
 def test_trials_spread_over_both_nodes_and_equal_local_runs(cluster, reference, tmp_path):
     exp, runs = write_experiment(tmp_path), tmp_path / "runs"
-    r = subprocess.run(ray_sweep(cluster, exp, runs), env=cluster.env, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(ray_sweep(cluster, exp, runs), env=cluster.env, capture_output=True, text=True, timeout=GUARD_S)
     assert r.returncode == 0, r.stderr
     st = status(runs)
     assert {n["node"] for n in st["cluster"]} == {cluster.id("head_node"), cluster.id("second_node")}
@@ -304,6 +307,7 @@ def test_trials_spread_over_both_nodes_and_equal_local_runs(cluster, reference, 
 
 
 @pytest.mark.slow  # a Ray cluster of two nodes and real trial processes
+@pytest.mark.cluster
 def test_a_node_lost_mid_trial_resumes_on_the_survivor(cluster, reference, tmp_path):
     if not cluster.alive("second_node"):
         cluster.start_node("second_node")
@@ -325,10 +329,10 @@ def test_a_node_lost_mid_trial_resumes_on_the_survivor(cluster, reference, tmp_p
                     return k
             return None
 
-        key = wait_until(on_second_node_after_a_checkpoint, 300, "a trial's checkpoint on the second node", p)
+        key = wait_until(on_second_node_after_a_checkpoint, GUARD_S, "a trial's checkpoint on the second node", p)
         cluster.kill_raylet("second_node")
         killed = time.time()
-        assert p.wait(timeout=600) == 0, err.read_text()
+        assert p.wait(timeout=GUARD_S) == 0, err.read_text()
     finally:
         if p.poll() is None:
             p.kill()
@@ -350,6 +354,7 @@ def test_a_node_lost_mid_trial_resumes_on_the_survivor(cluster, reference, tmp_p
 
 
 @pytest.mark.slow  # a Ray cluster of two nodes and real trial processes
+@pytest.mark.cluster
 def test_a_second_loss_of_the_same_trial_is_bounded_by_retries(cluster, tmp_path):
     """One trial that only the second node can run (a custom resource): lost there twice with --retries 1 (each
     time the whole node: raylet, workers and trial at once), it is reported failed."""
@@ -370,12 +375,12 @@ def test_a_second_loss_of_the_same_trial_is_bounded_by_retries(cluster, tmp_path
                 steps = checkpoint_steps(rd) if rd.is_dir() else []
                 return where(runs, key).get("node") == node and steps and since < steps[-1] < STEPS
 
-            wait_until(running_past_a_new_checkpoint, 300, f"attempt {attempt}'s new checkpoint", p)
+            wait_until(running_past_a_new_checkpoint, GUARD_S, f"attempt {attempt}'s new checkpoint", p)
             cluster.kill_node("second_node")  # the whole node: raylet, workers and the trial
             lost.append(node)
             if attempt == 1:
                 cluster.start_node("second_node")  # a new node with the resource: the retry runs there
-        assert p.wait(timeout=300) == 1, err.read_text()
+        assert p.wait(timeout=GUARD_S) == 1, err.read_text()
     finally:
         if p.poll() is None:
             p.kill()
@@ -391,6 +396,7 @@ def test_a_second_loss_of_the_same_trial_is_bounded_by_retries(cluster, tmp_path
 
 
 @pytest.mark.slow  # a Ray cluster of two nodes and real trial processes
+@pytest.mark.cluster
 def test_driver_stopped_then_rerun_skips_finished_and_resumes_running(cluster, reference, tmp_path):
     if not cluster.alive("second_node"):
         cluster.start_node("second_node")
@@ -406,9 +412,9 @@ def test_driver_stopped_then_rerun_skips_finished_and_resumes_running(cluster, r
             midway = [k for k, s in steps.items() if s and s[-1] <= STEPS // 2]  # (not about to finish)
             return (done, midway) if done and midway else None
 
-        done, midway = wait_until(one_finished_one_midway, 400, "a finished trial and one midway", p)
+        done, midway = wait_until(one_finished_one_midway, GUARD_S, "a finished trial and one midway", p)
         p.send_signal(signal.SIGTERM)
-        assert p.wait(timeout=300) == 130, err.read_text()
+        assert p.wait(timeout=GUARD_S) == 130, err.read_text()
     finally:
         if p.poll() is None:
             p.kill()
@@ -424,7 +430,7 @@ def test_driver_stopped_then_rerun_skips_finished_and_resumes_running(cluster, r
     assert all(st[k]["history"][-1]["outcome"] == "stopped" and at[k] < STEPS for k in stopped)
     assert all(at[k] >= 100 for k in midway)
     # the same command again: finished trials skipped, stopped ones resumed, the others run
-    r = subprocess.run(cmd, env=cluster.env, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(cmd, env=cluster.env, capture_output=True, text=True, timeout=GUARD_S)
     assert r.returncode == 0, r.stderr
     st = status(runs)["trials"]
     for k in KEYS:
@@ -440,6 +446,7 @@ def test_driver_stopped_then_rerun_skips_finished_and_resumes_running(cluster, r
 
 
 @pytest.mark.slow  # a Ray cluster of two nodes and real trial processes
+@pytest.mark.cluster
 def test_a_node_that_cannot_see_the_runs_directory_is_refused(cluster, tmp_path):
     """A third node whose view of the runs directory is a private, empty file system (a mount namespace of its
     own): the sweep refuses on start, in one paragraph naming the node, and runs nothing."""
@@ -452,7 +459,8 @@ def test_a_node_that_cannot_see_the_runs_directory_is_refused(cluster, tmp_path)
     node = cluster.start_node("third_node", ip="127.0.0.3", wrap=wrap)
     try:
         exp = write_experiment(tmp_path)
-        r = subprocess.run(ray_sweep(cluster, exp, runs), env=cluster.env, capture_output=True, text=True, timeout=300)
+        cmd = ray_sweep(cluster, exp, runs)
+        r = subprocess.run(cmd, env=cluster.env, capture_output=True, text=True, timeout=GUARD_S)
     finally:
         cluster.kill_node("third_node")
     assert r.returncode == 2, r.stderr
@@ -504,7 +512,7 @@ def test_a_killed_sweep_leaves_no_trial_writing(tmp_path):
     rd = run_dir(runs, KEYS[0])
     p = subprocess.Popen(sweep_cmd(exp, runs, "--seeds", "0"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        wait_until(lambda: rd.is_dir() and checkpoint_steps(rd), 300, "the trial's first checkpoint", p)
+        wait_until(lambda: rd.is_dir() and checkpoint_steps(rd), GUARD_S, "the trial's first checkpoint", p)
     finally:
         p.kill()
         p.wait()

@@ -775,7 +775,10 @@ def run_sweep(
             unit = queue.pop(0)
             held = _unit_holder(unit, exp_dir)
             key = unit[0].key
-            if held is not None and time.time() - held_since.setdefault(key, time.time()) < LOCK_WAIT_S:
+            # Only a retry waits (its lost attempt may still be stopping); a first attempt on a directory held
+            # by someone else is refused at once by the trial, which touches nothing.
+            retry = records[key]["attempts"] > 0
+            if held is not None and retry and time.time() - held_since.setdefault(key, time.time()) < LOCK_WAIT_S:
                 if records[key]["status"] != "waiting":
                     for t in unit:
                         records[t.key]["status"] = "waiting"
@@ -903,10 +906,13 @@ def run_sweep(
             for t in unit:
                 rec = records[t.key]
                 rd = Path(rec["run_dir"])
-                rec["status"] = "interrupted"
                 entry = rec["history"][-1]
                 entry.update(node, ended=time.strftime("%F %T"), step=reached_step(rd), outcome="stopped")
+                rec["status"] = "interrupted"
                 pid = rundir.holder(rd)
+                if pid is None and entry["step"] >= t.config.steps:  # it finished before the stop reached it
+                    rec.update(status="done", final_eval=final_eval(rd))
+                    entry["outcome"] = "done"
                 if pid is not None:  # its process did not stop in time: say so (the next sweep waits for it)
                     entry["outcome"] = f"stopped; still written by process {pid or '?'}"
                     print(
