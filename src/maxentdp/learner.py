@@ -346,7 +346,6 @@ class Learner:
             (closs, q), cgrad = jax.value_and_grad(critic_loss, has_aux=True)(st.critic)
             cupd, critic_opt = self.critic_tx.update(cgrad, st.critic_opt, st.critic)
             critic = optax.apply_updates(st.critic, cupd)
-            target = None  # Polyak-averaged below, after the actor (the order the records were made in)
             # The actor learns against the critics before this update.
             actor_critic, weights_critic = st.critic, st.critic_target
 
@@ -367,7 +366,7 @@ class Learner:
             actor, actor_opt, log_alpha, alpha_opt, am = self._actor_step(
                 st, actor_critic, weights_critic, obs, act, alpha, logp, keys
             )
-        if target is None:
+        if not self.crossq:  # Polyak-averaged after the actor: the order the records were made in
             target = optax.incremental_update(critic, st.critic_target, c.tau)
         held, am = am, dict(am)
         aloss, alpha_m = am.pop("train/actor_loss"), {}

@@ -211,14 +211,7 @@ def critic_apply(params: list, obs, act):
     if isinstance(params, NormCritic):
         return _norm_critic_apply(params, obs, act)
 
-    def one(p):
-        shape = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
-        x = jnp.concatenate(
-            [jnp.broadcast_to(obs, shape + obs.shape[-1:]), jnp.broadcast_to(act, shape + act.shape[-1:])], axis=-1
-        )
-        return mlp_apply(p, x, jax.nn.relu)[..., 0]
-
-    return jax.vmap(one)(params)
+    return jax.vmap(lambda p: mlp_apply(p, concat_sa(obs, act), jax.nn.relu)[..., 0])(params)
 
 
 def critic_obs_features(params: list, obs):
@@ -245,10 +238,7 @@ def critic_head(params: list, h0, act, loop: bool = False):
         x = jax.nn.relu(matmul(act, p[0]["kernel"][-d:]) + h)
         return mlp_apply(p[1:], x, jax.nn.relu)[..., 0]
 
-    if not loop:
-        return jax.vmap(one)(params, h0)
-    members = jax.tree_util.tree_leaves(params)[0].shape[0]
-    return jnp.stack([one(jax.tree_util.tree_map(lambda x, j=j: x[j], params), h0[j]) for j in range(members)])
+    return _map_members(one, jax.tree_util.tree_leaves(params)[0].shape[0], loop, params, h0)
 
 
 def critic_apply_factored(params: list, obs, act, loop: bool = False):
@@ -376,11 +366,11 @@ def norm_critic_train(critic: NormCritic, params, obs, act, momentum: float, war
                 x = jax.nn.relu(x)
         return x[..., 0], new
 
-    q, stats = _map_members(one, critic.steps.shape[0], loop, params, critic.stats, critic.steps)
-    return q, stats
+    return _map_members(one, critic.steps.shape[0], loop, params, critic.stats, critic.steps)
 
 
 def concat_sa(obs, act):
+    """``concat[s, a]`` with the batch shapes of both broadcast together: (..., S), (..., d) -> (..., S + d)."""
     shape = jnp.broadcast_shapes(obs.shape[:-1], act.shape[:-1])
     return jnp.concatenate(
         [jnp.broadcast_to(obs, shape + obs.shape[-1:]), jnp.broadcast_to(act, shape + act.shape[-1:])], axis=-1
