@@ -92,6 +92,16 @@ def as_args(options: dict) -> list[str]:
 TINY_ARGS = [*as_args(TINY), *as_args(dict(rnd_hidden=(32,), rnd_embed=8)), "--no-progress"]
 
 
+def last_step(rd) -> int:
+    """The step of a run directory's last ``metrics.csv`` row (-1 while it has none or cannot be read)."""
+    try:
+        lines = (rd / "metrics.csv").read_text().splitlines()
+    except OSError:
+        return -1
+    cells = lines[-1].split(",") if len(lines) > 1 else []
+    return int(cells[0]) if cells and cells[0].isdigit() else -1
+
+
 def tb_events(run_dir):
     """Every event in a run's TensorBoard files (TFRecord framing parsed with tensorboardX's protobufs)."""
     import struct

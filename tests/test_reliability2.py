@@ -12,7 +12,7 @@ import broken_envs  # noqa: F401  (registers the broken environments)
 import numpy as np
 import pytest
 
-from conftest import TINY_ARGS
+from conftest import TINY_ARGS, last_step
 from maxentdp import checkpoint as ckpt
 from maxentdp import rundir
 from maxentdp.cli import main
@@ -38,15 +38,6 @@ def wait_until(cond, proc, timeout=180):
             raise AssertionError(proc.stderr.read())
         time.sleep(0.05)
     raise AssertionError("timed out")
-
-
-def last_step(rd):
-    try:
-        lines = (rd / "metrics.csv").read_text().splitlines()
-    except OSError:
-        return -1
-    cells = lines[-1].split(",") if len(lines) > 1 else []
-    return int(cells[0]) if cells and cells[0].isdigit() else -1
 
 
 def eval_steps(rd):

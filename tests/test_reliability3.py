@@ -12,7 +12,7 @@ import time
 import broken_envs  # noqa: F401  (registers the broken environments)
 import pytest
 
-from conftest import TINY_ARGS
+from conftest import TINY_ARGS, last_step
 from maxentdp import checkpoint as ckpt
 from maxentdp.cli import main
 
@@ -389,15 +389,6 @@ def test_the_python_api_refuses_type_mistakes(base_run, tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 
-def _last_step(rd):
-    try:
-        lines = (rd / "metrics.csv").read_text().splitlines()
-    except OSError:
-        return -1
-    cells = lines[-1].split(",") if len(lines) > 1 else []
-    return int(cells[0]) if cells and cells[0].isdigit() else -1
-
-
 def test_sighup_checkpoints_like_sigterm(tmp_path):
     import signal
 
@@ -408,7 +399,7 @@ def test_sighup_checkpoints_like_sigterm(tmp_path):
     )
     try:
         t0 = time.time()
-        while not (ckpt.latest_step(rd / "checkpoints") >= 100 and _last_step(rd) >= 150):
+        while not (ckpt.latest_step(rd / "checkpoints") >= 100 and last_step(rd) >= 150):
             assert p.poll() is None and time.time() - t0 < 180, p.stderr.read() if p.poll() is not None else "slow"
             time.sleep(0.05)
         p.send_signal(signal.SIGHUP)  # the terminal closed
@@ -434,7 +425,7 @@ def test_an_interrupt_inside_train_checkpoints_restores_handlers_and_raises_keyb
     sent = {}
 
     def interrupt():  # what Ctrl-C in Jupyter or pytest sends, once the run logs
-        while _last_step(rd) < 150:
+        while last_step(rd) < 150:
             time.sleep(0.02)
         sent["t"] = time.perf_counter()
         os.kill(os.getpid(), signal.SIGINT)
