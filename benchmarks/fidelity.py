@@ -77,7 +77,7 @@ from maxentdp import envs
 from maxentdp import networks as nets
 from maxentdp.config import make_config
 from maxentdp.learner import Learner
-from maxentdp.trainer import read_run_config
+from maxentdp.rundir import read_run_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from update_step import random_batch  # noqa: E402

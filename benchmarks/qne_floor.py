@@ -33,7 +33,7 @@ import numpy as np
 import optax
 
 from maxentdp.learner import Learner
-from maxentdp.trainer import read_run_config
+from maxentdp.rundir import read_run_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fidelity import load_checkpoint, recent_indices, sample_entropy, standard_error  # noqa: E402

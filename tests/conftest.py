@@ -136,6 +136,12 @@ LONGEST_S = {
     "tests/test_reliability.py::test_killed_or_stopped_run_resumes_to_the_uninterrupted_result": 60,
     "tests/test_train.py::test_each_extension_logs_checkpoints_and_resumes": 60,
     "tests/test_cli.py::test_train_resume_extend_and_eval": 57,
+    # measured in the fast tier on 2026-12-20 (2-core VM), before they moved to the slow tier
+    "tests/test_train.py::test_resume_continues_exactly": 30,
+    "tests/test_multigoal.py::test_rollouts_of_a_trained_policy_end_as_the_env_says": 47,
+    "tests/test_agent.py::test_blocked_and_flat_layouts_make_the_same_update": 23,
+    "tests/test_reliability2.py::test_sigterm_during_a_long_evaluation_stops_within_seconds": 34,
+    "tests/test_agent.py::test_bfloat16_products_round_the_operands_and_stay_close_to_float32": 34,
 }
 
 

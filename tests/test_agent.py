@@ -48,6 +48,7 @@ def test_soft_target_by_hand():
     np.testing.assert_allclose(y0, [10.0, 2.0, 2.6], rtol=1e-6)
 
 
+@pytest.mark.slow  # ~20 s on 2 cores: beyond the fast tier's budget
 def test_update_compiles_once_and_changes_everything():
     ag = Learner(tiny(auto_alpha=True, rnd=True), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
@@ -70,7 +71,7 @@ def test_metric_names_come_from_the_update_in_the_format_1_column_order():
     # committed format-1 run; reading them neither compiles nor counts as a compilation of the update.
     from pathlib import Path
 
-    from maxentdp.trainer import read_run_config
+    from maxentdp.rundir import read_run_config
 
     fixture = Path(__file__).parent / "fixtures" / "run_v1"
     info = json.loads((fixture / "config.json").read_text())
@@ -89,6 +90,7 @@ def test_metric_names_come_from_the_update_in_the_format_1_column_order():
     assert full.trace_count == 1
 
 
+@pytest.mark.slow  # ~13 s on 2 cores: beyond the fast tier's budget
 def test_update_target_uses_min_of_two_target_critics():
     # Make critic 1's target output much larger than critic 0's: the critic target must follow the min.
     ag = Learner(tiny(entropy_backup=False), OBS, ACT)
@@ -111,6 +113,7 @@ def test_ucb_select_by_hand():
     np.testing.assert_allclose(sd, [0.0, 0.0, 1.5])
 
 
+@pytest.mark.slow  # ~21 s on 2 cores: beyond the fast tier's budget
 def test_ucb_zero_is_the_baseline_and_positive_picks_the_best_candidate():
     obs = jnp.asarray(np.random.default_rng(0).normal(size=OBS), jnp.float32)
     base = Learner(tiny(), OBS, ACT)
@@ -219,6 +222,7 @@ SAVE_LOAD = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # ~14 s on 2 cores: beyond the fast tier's budget
 def test_save_load_in_a_fresh_process_gives_the_same_action_and_update(tmp_path):
     ag = Learner(tiny(auto_alpha=True, rnd=True), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
@@ -244,6 +248,7 @@ def test_save_load_in_a_fresh_process_gives_the_same_action_and_update(tmp_path)
     )
 
 
+@pytest.mark.slow  # ~12 s on 2 cores: beyond the fast tier's budget
 def test_chunked_logprob_equals_the_unchunked_reference():
     ag = Learner(tiny(logprob_samples=5, logprob_steps=6), OBS, ACT)
     st = ag.init(jax.random.PRNGKey(0))
@@ -261,6 +266,7 @@ def test_chunked_logprob_equals_the_unchunked_reference():
     np.testing.assert_allclose(fast, ref, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.slow  # ~47 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("extra", [{}, {"critics": 5, "critic_subset": 2, "ucb_coef": 0.1, "auto_alpha": True}])
 def test_blocked_and_flat_layouts_make_the_same_update(extra):
     # The CPU layout (log-probability per grid step, QNE in blocks of candidates, critics one after the
@@ -318,6 +324,7 @@ def test_fast_sampler_equals_the_reference_network():
     np.testing.assert_allclose(ag.policy.sample(st.actor, obs, jax.random.PRNGKey(4)), ref, atol=1e-5)
 
 
+@pytest.mark.slow  # ~24 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("K", [16, 2048])  # 2048 candidates -> blocks of 4 states (the chunked path)
 def test_qne_fast_path_equals_reference(K):
     ag = Learner(tiny(qne_candidates=K), OBS, ACT)
@@ -333,6 +340,7 @@ def test_qne_fast_path_equals_reference(K):
     np.testing.assert_allclose(fast, ref, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow  # ~29 s on 2 cores: beyond the fast tier's budget
 def test_sac_policy_density_and_update():
     from maxentdp.policies.gaussian import GaussianPolicy
 
@@ -361,6 +369,7 @@ def _dot_lines(agent, st, b):
     return [line for line in text.splitlines() if "stablehlo.dot_general" in line]
 
 
+@pytest.mark.slow  # ~12 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize(
     "precision,marker", [("float32", "precision = [HIGHEST, HIGHEST]"), ("tensorfloat32", "precision = [HIGH, HIGH]")]
 )
@@ -374,6 +383,7 @@ def test_every_product_of_the_update_carries_the_configured_precision(precision,
     assert all(marker in line for line in lines), [x for x in lines if marker not in x][:3]
 
 
+@pytest.mark.slow  # ~34 s on 2 cores: beyond the fast tier's budget
 def test_bfloat16_products_round_the_operands_and_stay_close_to_float32():
     c32, c16 = tiny(), tiny(matmul_precision="bfloat16")
     a32, a16 = Learner(c32, OBS, ACT), Learner(c16, OBS, ACT)

@@ -30,6 +30,7 @@ def tiny_run(tmp_path_factory):
     return r
 
 
+@pytest.mark.slow  # ~15 s on 2 cores: beyond the fast tier's budget
 def test_train_returns_the_run_and_load_acts(tiny_run):
     assert tiny_run["steps"] == 150 and np.isfinite(tiny_run["last_eval_return"])
     policy = maxentdp.load(tiny_run["run_dir"])
@@ -50,6 +51,7 @@ def test_train_returns_the_run_and_load_acts(tiny_run):
         policy.act(np.zeros(4), candidates=0)
 
 
+@pytest.mark.slow  # ~10 s on 2 cores: beyond the fast tier's budget
 def test_act_maps_actions_as_training_does(tiny_run):
     """Policy.act(candidates=1) = the rescaled policy sample that the trainer would send to the env."""
     import jax
@@ -80,6 +82,7 @@ def test_train_refuses_bad_options_as_the_cli_does(tmp_path):
     assert not rd.exists()
 
 
+@pytest.mark.slow  # ~11 s on 2 cores: beyond the fast tier's budget
 def test_load_refuses_foreign_missing_and_newer_dirs(tmp_path):
     with pytest.raises(RunDirError, match="does not exist"):
         maxentdp.load(tmp_path / "missing")
@@ -106,12 +109,13 @@ def test_the_trainer_module_and_the_api_function_coexist():
     import types
 
     import maxentdp.trainer
-    from maxentdp.trainer import evaluate_run  # noqa: F401
+    from maxentdp.evaluation import evaluate_run  # noqa: F401
 
     assert callable(maxentdp.train) and not isinstance(maxentdp.train, types.ModuleType) and callable(maxentdp.load)
     assert isinstance(maxentdp.trainer, types.ModuleType) and maxentdp.train is not maxentdp.trainer.train
 
 
+@pytest.mark.slow  # ~11 s on 2 cores: beyond the fast tier's budget
 def test_readme_example(tmp_path, monkeypatch):
     """The README's Python block, run as written, with tiny networks and step counts injected into its
     train() call (its other lines run unchanged) so that it takes seconds."""

@@ -33,6 +33,9 @@ CASES = {
     ],
     "sac": ["--preset", "lite", "--algo", "sac", *SHORT, "--checkpoint-every", "400"],
 }
+#: Columns a recorded run wrote that its policy no longer writes, because they do not apply to it (SAC has no
+#: QNE weights; the recorded file holds 0.0 in every row). They are removed from the recording before comparing.
+DROPPED = {"sac": ["train/qne_weight_max"]}
 
 
 def machine() -> dict:
@@ -49,6 +52,11 @@ def _cpuinfo() -> list[str]:
 
 def _rows(text: str) -> list[list[str]]:
     return list(csv.reader(io.StringIO(text)))
+
+
+def _without(rows: list[list[str]], columns: list[str]) -> list[list[str]]:
+    keep = [j for j, c in enumerate(rows[0]) if c not in columns]
+    return [[r[j] for j in keep] for r in rows]
 
 
 def _close(a: str, b: str) -> bool:
@@ -68,10 +76,13 @@ def test_faithful_configurations_reproduce_their_recorded_metrics(name, tmp_path
     assert cli.main(["train", *COMMON, *CASES[name], "--run-dir", str(run)]) == 0
     got, want = (run / "metrics.csv").read_text(), (FIXTURES / f"{name}.metrics.csv").read_text()
     recorded = json.loads((FIXTURES / "recorded.json").read_text())
+    rec = _rows(want)
+    for c in DROPPED.get(name, []):  # dropped only because it never said anything: empty or 0 in every row
+        assert {float(r[rec[0].index(c)] or 0) for r in rec[1:]} <= {0.0}
+    g, w = _rows(got), _without(rec, DROPPED.get(name, []))
     if machine() == recorded["machine"]:
-        assert got == want, f"{name}: metrics.csv differs from the recorded one on the machine that recorded it"
+        assert g == w, f"{name}: metrics.csv differs from the recorded one on the machine that recorded it"
         return
-    g, w = _rows(got), _rows(want)
     assert g[0] == w[0] and len(g) == len(w)
     bad = [
         (i, j, a, b) for i, (rg, rw) in enumerate(zip(g, w)) for j, (a, b) in enumerate(zip(rg, rw)) if not _close(a, b)

@@ -301,6 +301,7 @@ RELATION_CASES = [
     (["--critic-subset", "3"], "critic_subset", "--critic-subset=3: it exceeds the ensemble size --critics=2"),
     (["--video-every", "1", "--eval-episodes", "0"], "video_every", "--video-every=1: videos record evaluation"),
     (["--logprob-rule", "exact"], "logprob_rule", "--logprob-rule='exact': the exact density is the deterministic"),
+    (["--actor-norm", "renorm"], "actor_norm", "--actor-norm='renorm': batch renormalisation is built for"),
 ]
 
 BAD = [
@@ -359,6 +360,7 @@ def test_bad_resume_targets(tmp_path, capsys):
     assert rc == 2 and one_paragraph(err)
 
 
+@pytest.mark.slow  # ~19 s on 2 cores: beyond the fast tier's budget
 def test_train_resume_extend_and_eval(tmp_path, capsys):
     rd = str(tmp_path / "ip")
     rc, _, err = cli(capsys, "train", "--env", "InvertedPendulum-v5", "--steps", "200", "--run-dir", rd, *TINY_ARGS)

@@ -81,6 +81,7 @@ def _trained_norm_critic(E=2, S=3, d=2, hidden=(16, 8)):
     return nets.NormCritic(params, c.stats, c.steps)
 
 
+@pytest.mark.slow  # ~24 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("loop", [False, True])
 def test_factored_inference_path_equals_the_reference(loop):
     c = _trained_norm_critic()
@@ -92,6 +93,7 @@ def test_factored_inference_path_equals_the_reference(loop):
     np.testing.assert_allclose(np.asarray(fast), np.asarray(ref), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow  # ~14 s on 2 cores: beyond the fast tier's budget
 def test_training_mode_with_the_batch_statistics_equals_inference_mode():
     """After warm-up, with running statistics equal to the batch's, r = 1 and d = 0 (up to eps), so training mode
     computes what inference mode does -- the two paths are one network."""
@@ -131,6 +133,7 @@ def _leaves_equal(a, b) -> bool:
     return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
+@pytest.mark.slow  # ~28 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("algo", ["sac", "maxentdp"])
 def test_crossq_update_has_no_target_network_and_moves_the_statistics(algo):
     agent = Learner(tiny(algo=algo), 3, 1)
@@ -167,6 +170,7 @@ def test_crossq_target_is_the_joint_batch_soft_backup():
     assert float(m["train/target_mean"]) == pytest.approx(float(y.mean()), rel=1e-4, abs=1e-4)
 
 
+@pytest.mark.slow  # ~13 s on 2 cores: beyond the fast tier's budget
 def test_polyak_weights_critic_is_a_slow_copy():
     agent = Learner(tiny(weights_critic="polyak"), 3, 1)
     st = agent.init(jax.random.PRNGKey(0))
@@ -176,6 +180,7 @@ def test_polyak_weights_critic_is_a_slow_copy():
         np.testing.assert_allclose(np.asarray(t), np.asarray((1 - tau) * c0 + tau * c1), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow  # ~13 s on 2 cores: beyond the fast tier's budget
 def test_policy_delay_trains_the_actor_every_third_update_and_holds_its_metrics():
     agent = Learner(tiny(algo="sac", policy_delay=3, auto_alpha=True), 3, 1)
     st = agent.init(jax.random.PRNGKey(0))
@@ -191,6 +196,7 @@ def test_policy_delay_trains_the_actor_every_third_update_and_holds_its_metrics(
     assert agent.trace_count == 1
 
 
+@pytest.mark.slow  # ~9 s on 2 cores: beyond the fast tier's budget
 def test_crossq_state_round_trips_through_a_checkpoint(tmp_path):
     agent = Learner(tiny(algo="sac", policy_delay=2), 3, 1)
     st, _ = agent.update(agent.init(jax.random.PRNGKey(0)), batch())
@@ -205,3 +211,32 @@ def test_beta1_options_default_to_adams_and_are_validated():
         validate(make_config("paper", critic_beta1=1.0))
     with pytest.raises(ConfigError, match="policy-delay"):
         validate(make_config("paper", policy_delay=0))
+
+
+@pytest.mark.slow  # ~16 s on 2 cores: beyond the fast tier's budget
+def test_renorm_actor_trains_its_statistics_and_acts_with_them(tmp_path):
+    """--actor-norm renorm (CrossQ's actor): the actor loss runs in training mode and moves the running
+    statistics by the batch's (momentum m: mu <- m mu + (1 - m) mean(obs) on the input norm); acting, the
+    critic target's next actions and evaluation use inference mode; the state round-trips a checkpoint."""
+    agent = Learner(tiny(algo="sac", actor_norm="renorm"), 3, 1)
+    st = agent.init(jax.random.PRNGKey(0))
+    assert isinstance(st.actor, nets.NormMLP) and int(st.actor.steps) == 0
+    b = batch()
+    st1, m = agent.update(_copy(st), b)
+    assert bool(m["ok"]) and int(st1.actor.steps) == 1
+    mom = agent.cfg.renorm_momentum
+    expect = mom * np.zeros(3) + (1 - mom) * np.asarray(b["obs"]).mean(0)
+    np.testing.assert_allclose(np.asarray(st1.actor.stats[0]["mean"]), expect, rtol=1e-5, atol=1e-7)
+    # inference mode is the per-feature affine map of the running statistics
+    o = jnp.asarray([[0.3, -1.0, 2.0]])
+    mu = agent.policy.dist(st1.actor, o)[0]
+    x = o
+    for i, layer in enumerate(st1.actor.params["layers"]):
+        x = nets.renorm_inference(st1.actor.params["norms"][i], st1.actor.stats[i], x) @ layer["kernel"] + layer["bias"]
+        x = jax.nn.relu(x) if i < len(st1.actor.params["layers"]) - 1 else x
+    np.testing.assert_allclose(np.asarray(mu), np.asarray(x[:, :1]), rtol=1e-5, atol=1e-6)
+    checkpoint.save(tmp_path, 1, st1, {"x": np.zeros(1)}, {}, keep=1)
+    _, back, _ = checkpoint.load_latest(tmp_path, agent.init(jax.random.PRNGKey(1)))[:3]
+    assert _leaves_equal(back, st1)
+    with pytest.raises(ConfigError, match="actor-norm"):
+        validate(make_config("paper", actor_norm="renorm"))

@@ -85,6 +85,7 @@ def test_sampler_draws_the_gaussian_policy():
     np.testing.assert_allclose(a.std(0), sig, rtol=0.2)
 
 
+@pytest.mark.slow  # ~29 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("sig,d", [(0.1, 2), (0.2, 1), (0.15, 3)])
 def test_logprob_paper_rule_converges_as_T_grows(sig, d):
     mu = jnp.full((d,), 0.1)
@@ -167,6 +168,7 @@ def uniform_eps(a_t, logsnr):
     return truncated_normal_mean((a_t - jnp.sqrt(ab)) / s1, (a_t + jnp.sqrt(ab)) / s1)
 
 
+@pytest.mark.slow  # ~11 s on 2 cores: beyond the fast tier's budget
 def test_uniform_noise_prediction_is_the_truncated_normal_mean():
     # the closed-form predictor of the next test against scipy (float64), at every noise level of the estimator
     from scipy import stats
@@ -180,6 +182,7 @@ def test_uniform_noise_prediction_is_the_truncated_normal_mean():
         np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4, err_msg=f"log-SNR {lsnr}")
 
 
+@pytest.mark.slow  # ~25 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("d", [1, 3])
 def test_logprob_shapes_and_uniform_limit(d):
     # With the exact noise prediction of the uniform policy on [-1, 1]^d, Eq. 7 must give its log density,
@@ -201,6 +204,7 @@ def test_logprob_shapes_and_uniform_limit(d):
     assert float(zero.mean()) - true < -0.3 * d
 
 
+@pytest.mark.slow  # ~12 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("t", [0.05, 0.3, 0.6, 0.9])
 def test_qne_matches_the_boltzmann_noise(t):
     # Q(a) = -alpha ||a - c||^2 / (2 sig^2): the Boltzmann policy exp(Q/alpha) is N(c, sig^2), well inside
@@ -220,6 +224,40 @@ def test_qne_matches_the_boltzmann_noise(t):
     err = np.abs(np.asarray(est - exact))
     assert np.median(err) < 0.03, np.median(err)
     assert np.mean(err) < 0.06
+
+
+@pytest.mark.parametrize("t", [0.05, 0.3, 0.6, 0.9])
+def test_qne_matches_the_exact_posterior_noise_of_a_two_mode_policy(t):
+    """Q / alpha = log(N(a; c1, sig^2 I) + N(a; c2, sig^2 I)): the Boltzmann policy is an even two-mode mixture,
+    and the exact target noise is E[eps | a_t] = sum_i r_i(a_t) sqrt(1-ab) (a_t - sqrt(ab) c_i) / (ab sig^2 + 1 - ab)
+    with the posterior responsibilities r_i(a_t) proportional to N(a_t; sqrt(ab) c_i, (ab sig^2 + 1 - ab) I)."""
+    alpha, sig = 0.3, 0.1
+    c = jnp.array([[0.5, 0.4], [-0.5, -0.4]])
+    B, K = 64, 20000
+    ab = dfn.alpha_bar(jnp.full((B, 1), t))
+    k0, k1, k2, k3 = jax.random.split(jax.random.PRNGKey(int(t * 100) + 7), 4)
+    mode = jax.random.bernoulli(k0, 0.5, (B,)).astype(jnp.int32)
+    a0 = c[mode] + sig * jax.random.normal(k1, (B, 2))
+    a_t = jnp.sqrt(ab) * a0 + jnp.sqrt(1 - ab) * jax.random.normal(k2, (B, 2))
+    eps_k, cand = dfn.qne_candidates(k3, a_t, ab, K)
+    sq = jnp.sum((cand[:, :, None, :] - c) ** 2, -1)  # (B, K, 2 modes)
+    q = alpha * jax.scipy.special.logsumexp(-sq / (2 * sig**2), axis=-1)
+    est, _ = dfn.qne_target(q, eps_k, alpha)
+    v = ab * sig**2 + 1 - ab  # (B, 1): the variance of a_t under one mode
+    log_r = -jnp.sum((a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * c) ** 2, -1) / (2 * v)  # (B, 2)
+    r = jax.nn.softmax(log_r, axis=-1)
+    per_mode = jnp.sqrt(1 - ab)[:, None, :] * (a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * c) / v[:, None, :]
+    exact = jnp.sum(r[..., None] * per_mode, axis=1)
+    err = np.abs(np.asarray(est - exact))
+    assert np.median(err) < 0.03, np.median(err)
+    assert np.mean(err) < 0.06
+    # both modes matter: at the noisier levels some states are explained by both (0.1 < r < 0.9) ...
+    if t >= 0.6:
+        assert float(jnp.mean((r[:, 0] > 0.1) & (r[:, 0] < 0.9))) > 0.1
+    # ... and a one-mode answer (the nearer mode's noise alone) is measurably worse there
+    nearest = per_mode[jnp.arange(B), jnp.argmax(r, axis=-1)]
+    if t >= 0.6:
+        assert np.mean(np.abs(np.asarray(nearest - exact))) > 2 * np.mean(err)
 
 
 def test_qne_candidates_are_truncated_to_the_box():

@@ -52,7 +52,7 @@ def test_generated_tables_are_current():
 def test_metrics_table_lists_the_columns_a_run_writes():
     from maxentdp.config import make_config
     from maxentdp.learner import Learner
-    from maxentdp.trainer import metric_columns
+    from maxentdp.metric_names import metric_columns
 
     rows = dict(docs_tables.metric_rows())
     cfg = make_config("fast", auto_alpha=True, rnd=True, ucb_coef=0.1)
@@ -62,12 +62,16 @@ def test_metrics_table_lists_the_columns_a_run_writes():
     assert rows["temperature/alpha_loss"] == "with `--auto-alpha`" and rows["explore/rnd_loss"] == "with `--rnd`"
     assert rows["explore/q_std"] == "with `--ucb-coef` > 0" and rows["perf/update_share"] == "TensorBoard only"
     # a metric without a meaning (or a meaning without a metric) is refused, not rendered as a blank cell
+    from maxentdp.metric_names import METRIC_MEANINGS
+
     try:
-        docs_tables.METRIC_MEANINGS["train/made_up"] = "nothing"
+        METRIC_MEANINGS["train/made_up"] = "nothing"
         with pytest.raises(ValueError, match="train/made_up"):
             docs_tables.metrics_table()
     finally:
-        del docs_tables.METRIC_MEANINGS["train/made_up"]
+        del METRIC_MEANINGS["train/made_up"]
+    # a metric a policy does not have is said to belong to the others
+    assert rows["train/qne_weight_max"] == "with `--algo maxentdp`"
 
 
 def test_generated_sections_are_rewritten_in_place(tmp_path):

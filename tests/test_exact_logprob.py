@@ -61,6 +61,7 @@ def test_exact_density_is_the_density_of_the_linear_map_it_computes():
     np.testing.assert_allclose(np.asarray(logp), want, rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.slow  # ~15 s on 2 cores: beyond the fast tier's budget
 def test_exact_density_equals_the_jacobian_of_the_whole_sampler_for_a_nonlinear_network():
     """For a nonlinear noise network the step-by-step change of variables equals log N(z) - log|det dA/dz| of the
     whole map z -> a, differentiated at once (an independent computation of the same quantity)."""
@@ -100,6 +101,7 @@ def test_exact_rule_needs_the_ddim_sampler():
     validate(make_config("paper", logprob_rule="exact", sampler="ddim"))
 
 
+@pytest.mark.slow  # ~27 s on 2 cores: beyond the fast tier's budget
 def test_learner_trains_with_the_exact_rule_and_samples_what_it_scores():
     cfg = make_config(
         "paper",

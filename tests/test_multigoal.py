@@ -168,6 +168,7 @@ def tiny_runs(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow  # ~47 s on 2 cores: beyond the fast tier's budget
 def test_rollouts_of_a_trained_policy_end_as_the_env_says(tiny_runs):
     run = tiny_runs / "maxentdp_MultiGoal-v0" / "maxentdp" / "seed0"
     policy = maxentdp.load(run)
@@ -184,6 +185,7 @@ def test_rollouts_of_a_trained_policy_end_as_the_env_says(tiny_runs):
     assert a.shape == (7, 2) and np.all(np.abs(a) <= 1.0)
 
 
+@pytest.mark.slow  # ~11 s on 2 cores: beyond the fast tier's budget
 def test_figure_and_record_from_runs(tiny_runs, tmp_path, capsys):
     out, rec = tmp_path / "fig" / "multigoal.png", tmp_path / "multigoal.csv"
     argv = ["multigoal-figure", str(tiny_runs), "--out", str(out), "--csv", str(rec), "--episodes", "5"]

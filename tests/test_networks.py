@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from maxentdp import networks as nets
 
@@ -36,6 +37,7 @@ def test_noise_net_architecture():
     assert float(jnp.max(jnp.abs(p["main"][1]["bias"]))) == 0.0
 
 
+@pytest.mark.slow  # ~11 s on 2 cores: beyond the fast tier's budget
 def test_noise_factored_equals_reference():
     key = jax.random.PRNGKey(1)
     p = nets.noise_init(key, 5, 3, hidden=(64, 64), time_hidden=(32, 32), fourier=16)

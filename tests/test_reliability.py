@@ -149,6 +149,7 @@ def test_non_finite_environment_output_stops_the_run(tmp_path, env, what):
     assert all(int(n.split("_")[1]) < 130 for n in names)
 
 
+@pytest.mark.slow  # ~9 s on 2 cores: beyond the fast tier's budget
 def test_overflowing_loss_stops_within_one_update_and_no_bad_checkpoint(tmp_path):
     rd = tmp_path / "r"
     with pytest.raises(NonFiniteError) as e:
@@ -216,11 +217,13 @@ def test_a_crash_mid_save_leaves_the_previous_checkpoint_usable(tmp_path):
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "run_v1")
 
 
+@pytest.mark.slow  # ~18 s on 2 cores: beyond the fast tier's budget
 def test_committed_format_1_checkpoint_still_loads(tmp_path):
     from flax import serialization
 
+    from maxentdp.evaluation import evaluate_run
     from maxentdp.learner import Learner
-    from maxentdp.trainer import evaluate_run, read_run_config
+    from maxentdp.rundir import read_run_config
 
     r = evaluate_run(FIXTURE, episodes=1)
     assert r["step"] == 60 and np.isfinite(r["return_mean"])
@@ -257,7 +260,7 @@ def test_a_newer_checkpoint_format_is_refused_clearly(tmp_path):
     meta["format_version"] = 99
     (latest / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="format version 99.*Upgrade maxentdp"):
-        from maxentdp.trainer import evaluate_run
+        from maxentdp.evaluation import evaluate_run
 
         evaluate_run(rd, episodes=1)
 

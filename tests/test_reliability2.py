@@ -67,6 +67,7 @@ def hold_lock(path):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # ~19 s on 2 cores: beyond the fast tier's budget
 def test_a_live_run_is_refused_to_a_second_writer_and_readable(tmp_path, capsys):
     rd = tmp_path / "run"
     a = proc_train(rd, "--env", "InvertedPendulum-v5", "--steps", "100000", "--buffer-size", "5000")
@@ -224,7 +225,7 @@ def test_eval_of_a_run_without_checkpoint(tmp_path, capsys):
 def test_eval_warns_about_a_checkpoint_of_another_run(tmp_path):
     import shutil
 
-    from maxentdp.trainer import evaluate_run
+    from maxentdp.evaluation import evaluate_run
 
     rd = tmp_path / "run"
     shutil.copytree(os.path.join(os.path.dirname(__file__), "fixtures", "run_v1"), rd)
@@ -306,6 +307,7 @@ def _wait_with_rusage(p, timeout):
     raise AssertionError("did not exit")
 
 
+@pytest.mark.slow  # ~34 s on 2 cores: beyond the fast tier's budget
 def test_sigterm_during_a_long_evaluation_stops_within_seconds(tmp_path, capsys):
     rd = tmp_path / "run"
     p = proc_train(rd, "--env", "Pendulum-v1", "--steps", "200", "--eval-episodes", "5000")
@@ -340,7 +342,7 @@ def test_eval_of_a_live_run_reads_the_checkpoint_that_replaced_a_pruned_one(tmp_
     import jax
 
     from maxentdp.learner import Learner
-    from maxentdp.trainer import read_run_config
+    from maxentdp.rundir import read_run_config
 
     rd = tmp_path / "run"
     shutil.copytree(os.path.join(os.path.dirname(__file__), "fixtures", "run_v1"), rd)
@@ -380,7 +382,7 @@ def test_a_sweep_trial_on_a_held_directory_is_refused_untouched(tmp_path):
     finally:
         holder.kill()
         holder.wait()
-    assert rec["status"] == "config error" and rec["exit"] == 2 and rec["attempts"] == 1
-    assert f"is being written by process {holder.pid}" in open(rec["log"]).read()
+    assert rec.status == "config error" and rec.exit == 2 and rec.attempts == 1
+    assert f"is being written by process {holder.pid}" in open(rec.log).read()
     assert sorted(p.name for p in rd.iterdir()) == [".lock", "notes.txt"]
     assert sorted(p.name for p in rd.parent.iterdir()) == ["seed0"]  # nothing moved aside

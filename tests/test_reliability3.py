@@ -60,6 +60,7 @@ def rows(rd, name="metrics.csv"):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # ~40 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize(
     "field,value,shown", [("critics", 3, "critics = 3"), ("actor_hidden", [64, 64], "actor_hidden")]
 )
@@ -162,6 +163,24 @@ def test_a_header_of_foreign_columns_above_rows_is_refused(base_run, tmp_path, c
     err = capsys.readouterr().err
     assert "names columns this run does not write (train/other_loss)" in err and no_traceback(err), err
     assert (rd / "metrics.csv").read_text() == text and ckpt.latest_step(rd / "checkpoints") == 200
+
+
+def test_a_policy_writes_only_the_metrics_it_has_and_old_sac_files_resume(tmp_path):
+    """--algo sac has no QNE weights, so no train/qne_weight_max column (older versions wrote 0.0 there); a
+    resumed SAC run whose metrics.csv has that column rebuilds the file without it instead of refusing."""
+    from maxentdp.config import make_config
+    from maxentdp.learner import Learner
+    from maxentdp.logger import MetricsLogger
+
+    names = {algo: Learner(make_config("fast", algo=algo), 3, 1).metric_names for algo in ("maxentdp", "sac")}
+    assert "train/qne_weight_max" in names["maxentdp"] and "train/qne_weight_max" not in names["sac"]
+    cols = list(names["sac"])
+    old = ["step", *cols[:6], "train/qne_weight_max", *cols[6:]]
+    with open(tmp_path / "metrics.csv", "w", newline="") as f:
+        csv.writer(f).writerows([old, ["100", *["1.5"] * 6, "0.0", *["2.5"] * (len(cols) - 6)]])
+    with pytest.warns(UserWarning, match="rebuilt under the run's header"):
+        MetricsLogger(tmp_path, cols, resume_step=100, tensorboard=False).close()
+    assert rows(tmp_path) == [["step", *cols], ["100", *["1.5"] * 6, *["2.5"] * (len(cols) - 6)]]
 
 
 def test_wall_csv_is_cut_back_on_resume(base_run, tmp_path):
@@ -389,6 +408,7 @@ def test_the_python_api_refuses_type_mistakes(base_run, tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # ~9 s on 2 cores: beyond the fast tier's budget
 def test_sighup_checkpoints_like_sigterm(tmp_path):
     import signal
 
@@ -417,7 +437,7 @@ def test_an_interrupt_inside_train_checkpoints_restores_handlers_and_raises_keyb
 
     import maxentdp
     from conftest import TINY
-    from maxentdp.trainer import Interrupted
+    from maxentdp.signals import Interrupted
 
     rd = tmp_path / "run"
     sigs = [s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)]

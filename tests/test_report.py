@@ -23,7 +23,7 @@ from maxentdp.cli import main
 from maxentdp.config import Config
 from maxentdp.errors import ConfigError, RunDirError
 from maxentdp.learner import Learner
-from maxentdp.logger import EVAL_COLUMNS
+from maxentdp.metric_names import EVAL_COLUMNS
 from maxentdp.report import REPORT_MARKER, build_report, collect_runs, iqm_ci, variant_label, variant_name
 
 FIXTURE = Path(__file__).parent / "fixtures" / "run_v1"

@@ -10,7 +10,7 @@ from maxentdp import experiments
 from maxentdp.cli import main
 from maxentdp.errors import ConfigError
 from maxentdp.report import build_report, parse_thresholds
-from maxentdp.trainer import append_wall
+from maxentdp.rundir import append_wall
 from test_report import PAPER, make_run, seed_number
 
 

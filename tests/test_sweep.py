@@ -15,7 +15,7 @@ import pytest
 
 from maxentdp import experiments, rundir
 from maxentdp.cli import main
-from maxentdp.sweep import group_command, reached_step, trial_command
+from maxentdp.sweep import Status, TrialRecord, failed, group_command, reached_step, summary_table, trial_command
 
 TINY = """
 steps = {steps}
@@ -352,3 +352,29 @@ def test_study_driver_runs_its_stages_in_order_and_stops_on_a_stop(tmp_path):
     ]
     rc, calls = drive("0 130")
     assert rc == 130 and len(calls) == 2
+
+
+def test_trial_records_are_typed_and_keep_the_sweep_json_format():
+    """A record is a dataclass with a Status; sweep.json holds its fields, the optional ones only once known, and
+    the status as the string the progress lines show; only the three done states count as finished."""
+    rec = TrialRecord("Pendulum-v1", "base", 0, 300, "/runs/x", "/runs/x.log")
+    assert rec.to_json() == {
+        "env": "Pendulum-v1",
+        "variant": "base",
+        "seed": 0,
+        "steps": 300,
+        "run_dir": "/runs/x",
+        "log": "/runs/x.log",
+        "attempts": 0,
+        "status": "pending",
+        "exit": None,
+        "history": [],
+    }
+    rec.status, rec.final_eval, rec.wall_s, rec.attempts = Status.DONE, -150.0, 12.34, 1
+    assert json.loads(json.dumps(rec.to_json()))["status"] == "done" and f"{rec.status}" == "done"
+    assert rec.to_json()["final_eval"] == -150.0 and "node" not in rec.to_json()
+    assert {s.value for s in Status if s.finished} == {"done", "done (skipped)", "done (recorded)"}
+    other = dataclasses.replace(rec, status=Status.RETRYING, final_eval=None, wall_s=None)
+    assert failed({"a": rec, "b": other}) == ["b"]
+    table = summary_table({"a": rec, "b": other}).splitlines()
+    assert table[1].split() == ["a", "done", "1", "-150.0", "12"] and table[2].split() == ["b", "retrying", "1"]

@@ -44,6 +44,7 @@ def test_truncation_is_not_termination(tmp_path):
     assert meta["host"]["episodes"] - int(ends7.sum() + truncated.sum()) in (0, 1)
 
 
+@pytest.mark.slow  # ~20 s on 2 cores: beyond the fast tier's budget
 def test_run_dir_contents_and_metrics(tmp_path):
     rd = tmp_path / "run"
     s = train(cfg(rnd=True, auto_alpha=True), rd, progress=False, quiet=True)
@@ -70,6 +71,7 @@ def test_run_dir_contents_and_metrics(tmp_path):
     assert 0 < secs[0] <= secs[1] <= secs[2] <= s["wall_s"]
 
 
+@pytest.mark.slow  # ~10 s on 2 cores: beyond the fast tier's budget
 def test_same_seed_same_run_different_seed_differs(tmp_path):
     train(cfg(steps=200), tmp_path / "a", progress=False, quiet=True)
     train(cfg(steps=200), tmp_path / "b", progress=False, quiet=True)
@@ -79,6 +81,7 @@ def test_same_seed_same_run_different_seed_differs(tmp_path):
     assert latest_agent_bytes(tmp_path / "a") != latest_agent_bytes(tmp_path / "c")
 
 
+@pytest.mark.slow  # ~60 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("extra", [{}, {"rnd": True, "auto_alpha": True, "critics": 3, "ucb_coef": 0.5}])
 def test_resume_continues_exactly(tmp_path, extra):
     train(cfg(**extra), tmp_path / "full", progress=False, quiet=True)
@@ -115,6 +118,7 @@ VARIANTS = {
 }
 
 
+@pytest.mark.slow  # ~160 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
     extra, names = VARIANTS[name]
@@ -137,6 +141,7 @@ def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
     assert int(rows[-1]["step"]) == 300 and ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000300"
 
 
+@pytest.mark.slow  # ~22 s on 2 cores: beyond the fast tier's budget
 def test_collapsing_temperature_is_noticed_once_per_seed(tmp_path, capsys):
     """--auto-alpha whose target entropy is far below the policy's: alpha falls without end, and each seed says so
     once (at alpha_lr 3, one seed's alpha was 7e-9 of its start at step 100 and stayed there: one notice although

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 SCRIPT = str(Path(__file__).resolve().parents[1] / "benchmarks" / "train_speed.py")
 
 
@@ -14,6 +16,7 @@ def run(*args):
     return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow  # ~27 s on 2 cores: beyond the fast tier's budget
 def test_a_train_option_reaches_the_timed_run():
     p = run("--env", "Pendulum-v1", "--preset", "fast", "--warmup", "128", "--updates", "2", "--qne-candidates", "8")
     assert p.returncode == 0, p.stderr
@@ -23,6 +26,7 @@ def test_a_train_option_reaches_the_timed_run():
     assert r["learning_steps"] == 2 and r["ms_per_step"] > 0 and r["compiles"] == 1
 
 
+@pytest.mark.slow  # ~15 s on 2 cores: beyond the fast tier's budget
 def test_options_it_sets_itself_and_bad_values_are_one_line_errors():
     for args, says in [
         (["--steps", "5"], "steps are set by this benchmark"),

@@ -11,7 +11,8 @@ import pytest
 from maxentdp import video
 from maxentdp.cli import main
 from maxentdp.errors import ConfigError, RenderError
-from maxentdp.trainer import evaluate_run, train
+from maxentdp.evaluation import evaluate_run
+from maxentdp.trainer import train
 from test_train import cfg
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # this machine and CI have Mesa's EGL; OSMesa is the fallback
@@ -42,6 +43,7 @@ def runs(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow  # ~14 s on 2 cores: beyond the fast tier's budget
 def test_train_records_evaluations_without_changing_the_run(runs):
     # evaluations at steps 100 and 150 (the last); --video-every 1 records the first episode of each
     assert sorted(p.name for p in (runs / "with" / "videos").iterdir()) == ["step_000000100.mp4", "step_000000150.mp4"]

@@ -105,7 +105,7 @@ def train(
     ``run_dir`` (pass it to :func:`load`), ``steps`` and ``last_eval_return`` (and, with ``seeds``,
     ``run_dirs`` and ``last_eval_returns``). Bad input raises :class:`maxentdp.errors.UserError` with the
     command line's message; a SIGINT/SIGTERM/SIGHUP writes a checkpoint, restores the caller's signal
-    handlers and raises ``maxentdp.trainer.Interrupted``, a ``KeyboardInterrupt``.
+    handlers and raises ``maxentdp.signals.Interrupted``, a ``KeyboardInterrupt``.
     """
     for name, v in (("run_dir", run_dir), ("resume", resume)):
         _check_path(name, v)
@@ -173,27 +173,14 @@ class Policy:
 
     def _fn(self, candidates: int | None):
         """Jitted (state, obs (B, S), keys (B,)) -> actions (B, d) in [-1, 1] for ``candidates``."""
-        if candidates in self._fns:
-            return self._fns[candidates]
-        import jax
-        import jax.numpy as jnp
+        if candidates not in self._fns:
+            import functools
 
-        from . import networks as nets
+            import jax
 
-        agent = self._agent
-
-        def one(st, obs, key):
-            if candidates is None:  # the evaluation protocol of the run (`maxentdp eval`)
-                return agent._act_eval(st, obs, key)
-            if candidates == 1:
-                return agent.policy.sample(st.actor, obs[None], key)[0]
-            o = jnp.broadcast_to(obs, (candidates, obs.shape[-1]))
-            a = agent.policy.sample(st.actor, o, key)
-            return a[jnp.argmax(nets.critic_apply_factored(st.critic_target, o, a).min(axis=0))]
-
-        fn = jax.jit(jax.vmap(agent._at_precision(one), in_axes=(None, 0, 0)))
-        self._fns[candidates] = fn
-        return fn
+            one = functools.partial(self._agent.policy_action, candidates=candidates)
+            self._fns[candidates] = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+        return self._fns[candidates]
 
     def act(self, obs, candidates: int | None = None) -> np.ndarray:
         """Actions for one observation (S,) -> (d,) or a batch (B, S) -> (B, d), NumPy in and out, in the
@@ -257,33 +244,10 @@ def load(run_dir, seed: int = 0) -> Policy:
         raise ConfigError(f"Invalid seed={seed!r}: expected an integer from 0 to {MAX_SEED} (it seeds Policy.act).")
     seed = int(seed)
 
-    import jax
+    from .evaluation import load_trained
 
-    from . import checkpoint as ckpt
-    from . import envs
-    from .config import validate
-    from .learner import Learner
-
-    _t = _trainer()
-    run_dir = Path(run_dir)
-    group = _t.seed_group(run_dir)
-    if group:
-        from .errors import RunDirError
-
-        raise RunDirError(
-            f"{run_dir} holds the seeds {group} of a --seeds run; load one of them, e.g. "
-            f"maxentdp.load('{_t.seed_dir(run_dir, group[0])}')."
-        )
-    cfg = _t.read_run_config(run_dir, "load")
-    validate(cfg)
-    cfg = cfg.resolved()
-    env = envs.make_env(cfg.env)
+    tr = load_trained(run_dir, "load")
     try:
-        obs_dim, act_dim = envs.env_dims(env)
-        agent = Learner(cfg, obs_dim, act_dim)
-        meta, state, _ = ckpt.load_latest(
-            run_dir / "checkpoints", agent.init(jax.random.PRNGKey(cfg.seed)), with_host=False
-        )
-        return Policy(run_dir, cfg, agent, state, meta["step"], env, seed)
+        return Policy(tr.run_dir, tr.cfg, tr.agent, tr.state, tr.step, tr.env, seed)
     finally:
-        env.close()
+        tr.env.close()

@@ -355,7 +355,8 @@ def _dispatch(args) -> int:
                 raise ConfigError("Give either --seed (one run) or --seeds (several at once), not both.")
             cfg = make_config(preset, **given)
             rundir.precheck_new(cfg, args.run_dir, args.overwrite, args.seeds)
-        from .trainer import EXIT_INTERRUPTED, Interrupted, resume, train
+        from .signals import EXIT_INTERRUPTED, Interrupted
+        from .trainer import resume, train
 
         try:
             if args.resume is not None:
@@ -387,7 +388,7 @@ def _dispatch(args) -> int:
             from .video import check_output
 
             check_output(args.video)
-        from .trainer import evaluate_run
+        from .evaluation import evaluate_run
 
         r = evaluate_run(args.run_dir, args.episodes, args.candidates, video=args.video)
         if args.json:

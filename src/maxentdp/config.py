@@ -454,6 +454,14 @@ class Config:
         CRITICS,
         number(0, 1, hi_open=True, fix="Adam's default is 0.9."),
     )
+    actor_norm: str = _opt(
+        "none",
+        "Normalisation inside the Gaussian actor of --algo sac: 'none', or 'renorm' (batch renormalisation on its "
+        "input and after every hidden layer, as CrossQ's actor; --renorm-momentum, --renorm-warmup in actor updates).",
+        CRITICS,
+        choices=("none", "renorm"),
+        structural=True,
+    )
     # --- RND ------------------------------------------------------------------------------------
     rnd: bool = _opt(
         False, "Add a Random Network Distillation intrinsic reward (Burda et al. 2018).", RND, structural=True
@@ -628,6 +636,13 @@ RELATIONS = (
         lambda c: c.logprob_rule == "exact" and c.sampler != "ddim",
         "the exact density is the deterministic DDIM sampler's, and --sampler is {sampler}",
         "Add --sampler ddim, or pick --logprob-rule midpoint.",
+    ),
+    Relation(
+        "actor_norm",
+        "'renorm' needs --algo sac",
+        lambda c: c.actor_norm != "none" and c.algo != "sac",
+        "batch renormalisation is built for the Gaussian actor, and --algo is {algo}",
+        "Add --algo sac, or leave --actor-norm out.",
     ),
     Relation(
         "critic_subset",

@@ -296,3 +296,50 @@ def gymnasium_check(env_id: str) -> tuple[str, bool, str]:
 class _Bad(Exception):
     def __init__(self, check, msg):
         self.check, self.msg = check, msg
+
+
+# --------------------------------------------------------------------------------------------
+# Calling a user environment from a run
+# --------------------------------------------------------------------------------------------
+
+
+class EnvRaised(Exception):
+    """A user environment raised inside ``reset`` or ``step`` (wrapped so the loop can checkpoint first), or
+    (``returned`` set) returned what the run cannot store, e.g. an observation of another shape."""
+
+    def __init__(self, call: str, error: BaseException | None, returned: str | None = None):
+        self.call, self.error, self.returned = call, error, returned
+        super().__init__(f"{call}: {returned}" if returned else f"{call}: {type(error).__name__}: {error}")
+
+
+def obs_problem(obs, space) -> str | None:
+    """Why ``obs`` cannot be stored as an observation of the flat Box ``space`` (None when it can)."""
+    try:
+        a = np.asarray(obs, np.float32)
+    except (TypeError, ValueError):
+        return (
+            f"an observation of type {type(obs).__name__} that is not an array of numbers, where its "
+            f"observation_space promises shape {tuple(space.shape)} and dtype {space.dtype}"
+        )
+    if a.shape == tuple(space.shape):
+        return None
+    return (
+        f"an observation of shape {tuple(np.shape(obs))} and dtype {np.asarray(obs).dtype}, where its "
+        f"observation_space (and every observation before) has shape {tuple(space.shape)} and dtype {space.dtype}"
+    )
+
+
+def checked_obs(env, obs, call: str) -> np.ndarray:
+    """``obs`` as float32, or :class:`EnvRaised` (``returned``) when its shape is not the environment's."""
+    problem = obs_problem(obs, env.observation_space)
+    if problem is not None:
+        raise EnvRaised(call, None, returned=problem)
+    return np.asarray(obs, np.float32)
+
+
+def env_call(env, call: str, *args, **kw):
+    """``env.reset`` or ``env.step``; whatever a user environment raises comes back as :class:`EnvRaised`."""
+    try:
+        return getattr(env, call)(*args, **kw)
+    except Exception as e:
+        raise EnvRaised(call, e) from e

@@ -25,6 +25,8 @@ import optax
 from . import networks as nets
 from . import policies
 from .config import Config
+from .metric_names import Q_STD, UCB_BONUS
+from .policies.common import best_of
 
 
 def soft_target(reward, terminated, q_next, logp_next, alpha, gamma: float, entropy_backup: bool = True):
@@ -221,7 +223,7 @@ class Learner:
             )
         state = AgentState(
             actor=actor,
-            actor_opt=self.actor_tx.init(actor),
+            actor_opt=self.actor_tx.init(actor.params if isinstance(actor, nets.NormMLP) else actor),
             critic=critic,
             critic_opt=self.critic_tx.init(critic.params if self.crossq else critic),
             critic_target=critic,
@@ -411,9 +413,16 @@ class Learner:
         target). Returns the new actor, its optimiser state, log alpha, its optimiser state and the metrics."""
         c, pi = self.cfg, self.policy
         actor_loss, policy_m = pi.actor_loss(critic, weights_critic, obs, act, alpha, keys)
-        aloss, agrad = jax.value_and_grad(actor_loss)(st.actor)
-        aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor)
-        actor = optax.apply_updates(st.actor, aupd)
+        if isinstance(st.actor, nets.NormMLP):  # trained parameters and running statistics (--actor-norm renorm)
+            (aloss, stats), agrad = jax.value_and_grad(lambda p: actor_loss(st.actor.replace(params=p)), has_aux=True)(
+                st.actor.params
+            )
+            aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor.params)
+            actor = nets.NormMLP(optax.apply_updates(st.actor.params, aupd), stats, st.actor.steps + 1)
+        else:
+            aloss, agrad = jax.value_and_grad(actor_loss)(st.actor)
+            aupd, actor_opt = self.actor_tx.update(agrad, st.actor_opt, st.actor)
+            actor = optax.apply_updates(st.actor, aupd)
         log_alpha, alpha_opt, m = st.log_alpha, st.alpha_opt, {"train/actor_loss": aloss, **policy_m}
         if c.auto_alpha:
             al, ag = jax.value_and_grad(alpha_loss)(st.log_alpha, logp, self.target_entropy)
@@ -439,9 +448,18 @@ class Learner:
             a = self.policy.sample(st.actor, o, k)  # (M, d)
             qs = nets.critic_apply_factored(st.critic, o, a)  # (E, M)
             i, sd = ucb_select(qs, c.ucb_coef)
-            return st, a[i], {"explore/ucb_bonus": c.ucb_coef * sd[i], "explore/q_std": sd.mean()}
+            return st, a[i], {UCB_BONUS: c.ucb_coef * sd[i], Q_STD: sd.mean()}
         return st, self.policy.sample(st.actor, obs[None], k)[0], {}
 
     def _act_eval(self, st: AgentState, obs, key):
         """Evaluation action for one observation (S,): the policy's (docs/algorithm.md)."""
         return self.policy.eval_action(st.actor, st.critic_target, obs, key)
+
+    def policy_action(self, st: AgentState, obs, key, candidates: Optional[int] = None):
+        """An action for one observation (S,) -> (d,) outside training, a pure function to jit or vmap:
+        ``candidates=None`` the evaluation action (as ``act_eval``), ``candidates=C`` the best of C policy
+        samples by min target Q (1: one sample), for either policy (``maxentdp.load``'s ``act``)."""
+        with nets.matmul_precision(self.cfg.matmul_precision):
+            if candidates is None:
+                return self.policy.eval_action(st.actor, st.critic_target, obs, key)
+            return best_of(self.policy, st.actor, st.critic_target, obs, key, candidates)

@@ -9,8 +9,7 @@ import warnings
 from pathlib import Path
 
 from .errors import RunDirError
-
-EVAL_COLUMNS = ["eval/return_mean", "eval/return_std", "eval/length_mean"]
+from .metric_names import RETIRED_COLUMNS
 
 
 class MetricsLogger:
@@ -55,7 +54,7 @@ class MetricsLogger:
                 except ValueError:
                     pass
         if header != self.columns:
-            foreign = [c for c in header if c not in self.columns]
+            foreign = [c for c in header if c not in self.columns and c not in RETIRED_COLUMNS]
             if foreign and keep:
                 raise RunDirError(
                     f"{self.path}'s header names columns this run does not write ({', '.join(foreign[:3])}), so "

@@ -297,15 +297,9 @@ class NormCritic:
 
 def norm_critic_init(key, n: int, obs_dim: int, act_dim: int, hidden=(1024, 1024)) -> NormCritic:
     sizes = (obs_dim + act_dim, *hidden)
-
-    def one(k):
-        return {
-            "layers": mlp_init(k, (*sizes, 1)),
-            "norms": [{"scale": jnp.ones((m,), jnp.float32), "bias": jnp.zeros((m,), jnp.float32)} for m in sizes],
-        }
-
+    params = jax.vmap(lambda k: norm_mlp_layers_init(k, (*sizes, 1)))(jax.random.split(key, n))
     stats = [{"mean": jnp.zeros((n, m), jnp.float32), "var": jnp.ones((n, m), jnp.float32)} for m in sizes]
-    return NormCritic(jax.vmap(one)(jax.random.split(key, n)), stats, jnp.zeros((n,), jnp.int32))
+    return NormCritic(params, stats, jnp.zeros((n,), jnp.int32))
 
 
 def renorm_inference(norm: dict, stats: dict, x):
@@ -350,23 +344,64 @@ def _map_members(one, n: int, loop: bool, *trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
 
 
+def norm_mlp_layers_init(key, sizes: Sequence[int]) -> dict:
+    """``{"layers", "norms"}`` of a ReLU MLP ``sizes[0] -> ... -> sizes[-1]`` with a batch-renormalisation layer
+    on its input and after every hidden activation (scale 1, offset 0)."""
+    return {
+        "layers": mlp_init(key, sizes),
+        "norms": [{"scale": jnp.ones((m,), jnp.float32), "bias": jnp.zeros((m,), jnp.float32)} for m in sizes[:-1]],
+    }
+
+
+def norm_mlp_train(p: dict, stats: list, steps, x, momentum: float, warmup: int):
+    """One renormalised ReLU MLP (:func:`norm_mlp_layers_init`) in training mode on a batch x (N, m): its
+    output and the new running statistics of every norm (:func:`renorm_train`)."""
+    new = []
+    for i, layer in enumerate(p["layers"]):
+        if i < len(p["norms"]):
+            x, st = renorm_train(p["norms"][i], stats[i], steps, x, momentum, warmup)
+            new.append(st)
+        x = matmul(x, layer["kernel"]) + layer["bias"]
+        if i < len(p["layers"]) - 1:
+            x = jax.nn.relu(x)
+    return x, new
+
+
+def norm_mlp_inference(p: dict, stats: list, x):
+    """The same MLP in inference mode (every norm the fixed affine map of :func:`renorm_inference`)."""
+    for i, layer in enumerate(p["layers"]):
+        x = matmul(renorm_inference(p["norms"][i], stats[i], x), layer["kernel"]) + layer["bias"]
+        if i < len(p["layers"]) - 1:
+            x = jax.nn.relu(x)
+    return x
+
+
 def norm_critic_train(critic: NormCritic, params, obs, act, momentum: float, warmup: int, loop: bool = False):
     """Q_j(s, a) of every member in training mode on one batch (N, S), (N, d) -> (E, N), and the new
     running statistics. CrossQ passes ``concat`` of the replay batch and the next states with their
     policy actions, so that both are normalised with the statistics of their mixture."""
 
     def one(p, s, n):
-        x, new = concat_sa(obs, act), []
-        for i, layer in enumerate(p["layers"]):
-            if i < len(p["norms"]):
-                x, st = renorm_train(p["norms"][i], s[i], n, x, momentum, warmup)
-                new.append(st)
-            x = matmul(x, layer["kernel"]) + layer["bias"]
-            if i < len(p["layers"]) - 1:
-                x = jax.nn.relu(x)
+        x, new = norm_mlp_train(p, s, n, concat_sa(obs, act), momentum, warmup)
         return x[..., 0], new
 
     return _map_members(one, critic.steps.shape[0], loop, params, critic.stats, critic.steps)
+
+
+@flax.struct.dataclass
+class NormMLP:
+    """One renormalised MLP with its running statistics (the Gaussian actor under ``--actor-norm renorm``, as
+    CrossQ's actor; docs/algorithm.md §12): ``params`` (trained) as :func:`norm_mlp_layers_init`, ``stats`` the
+    running ``{"mean", "var"}`` of every norm's input, ``steps`` the training batches they have seen."""
+
+    params: Any
+    stats: Any
+    steps: jax.Array
+
+
+def norm_mlp_init(key, sizes: Sequence[int]) -> NormMLP:
+    stats = [{"mean": jnp.zeros((m,), jnp.float32), "var": jnp.ones((m,), jnp.float32)} for m in sizes[:-1]]
+    return NormMLP(norm_mlp_layers_init(key, sizes), stats, jnp.zeros((), jnp.int32))
 
 
 def concat_sa(obs, act):
@@ -380,15 +415,7 @@ def concat_sa(obs, act):
 def _norm_critic_apply(critic: NormCritic, obs, act):
     """Reference Q_j(s, a) in inference mode: (..., S), (..., d) -> (E, ...)."""
 
-    def one(p, s):
-        x = concat_sa(obs, act)
-        for i, layer in enumerate(p["layers"]):
-            x = matmul(renorm_inference(p["norms"][i], s[i], x), layer["kernel"]) + layer["bias"]
-            if i < len(p["layers"]) - 1:
-                x = jax.nn.relu(x)
-        return x[..., 0]
-
-    return jax.vmap(one)(critic.params, critic.stats)
+    return jax.vmap(lambda p, s: norm_mlp_inference(p, s, concat_sa(obs, act))[..., 0])(critic.params, critic.stats)
 
 
 def _norm_critic_obs_features(critic: NormCritic, obs):

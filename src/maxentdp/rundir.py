@@ -626,3 +626,40 @@ def clean_temporaries(run_dir: Path) -> None:
                         p.unlink()
                     except OSError:
                         pass
+
+
+def lock_run_dirs(resume: bool, overwrite: bool, parent: Path | None, dirs: list[Path]) -> list:
+    """The locks of every directory this run writes: the parent of ``--seeds`` and each seed directory."""
+    locks = []
+    try:
+        if resume:
+            for d in ([parent] if parent is not None else []) + list(dirs):
+                locks.append(lock_existing(d))
+        else:
+            locks += claim_new(parent if parent is not None else dirs[0], overwrite)
+            if parent is not None:
+                for d in dirs:
+                    locks += claim_new(d, overwrite=False)
+    except BaseException:
+        for lk in locks:
+            lk.release()
+        raise
+    return locks
+
+
+def append_wall(run_dir: Path, step: int, wall_s: float) -> None:
+    """One ``step,wall_s`` row of ``wall.csv`` per evaluation: the training wall time so far (summed over
+    resumes), kept out of ``metrics.csv`` so that a seed reproduces that file byte for byte."""
+    path = Path(run_dir) / WALL_FILE
+    new = not path.exists() or path.stat().st_size == 0
+    with open(path, "a") as f:
+        f.write(("step,wall_s\n" if new else "") + f"{int(step)},{wall_s:.3f}\n")
+
+
+def has_eval_row(run_dir: Path, step: int) -> bool:
+    """Whether ``metrics.csv`` holds an evaluation row of ``step``."""
+    try:
+        with open(Path(run_dir) / METRICS_FILE, newline="") as f:
+            return any(r.get("step") == str(step) and r.get("eval/return_mean") for r in csv.DictReader(f))
+    except OSError:
+        return False

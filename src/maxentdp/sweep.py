@@ -20,6 +20,8 @@ times, once the lost attempt's process has let go of the run directory's lock.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
+import enum
 import json
 import logging
 import os
@@ -35,7 +37,7 @@ from . import checkpoint as ckpt
 from . import rundir
 from .errors import ConfigError, RunDirError
 from .experiments import Experiment, Trial, write_config_file
-from .logger import EVAL_COLUMNS
+from .metric_names import EVAL_RETURN
 
 EXIT_CONFIG = 2  # `maxentdp train` exit status for a user/configuration error (never retried)
 
@@ -539,7 +541,7 @@ def trial_progress(run_dir: Path) -> tuple[int, float]:
     except (OSError, ValueError):
         return 0, float("nan")
     step = max((int(v[0][-1]) for v in m.values() if len(v[0])), default=0)
-    ev = m.get(EVAL_COLUMNS[0])
+    ev = m.get(EVAL_RETURN)
     return step, float(ev[1][-1]) if ev is not None and len(ev[1]) else float("nan")
 
 
@@ -601,6 +603,61 @@ def check_resources(resources) -> dict:
     return {k: float(v) for k, v in data.items()}
 
 
+class Status(str, enum.Enum):
+    """A trial's state in ``sweep.json`` (the value is what the file and the progress lines show)."""
+
+    PENDING = "pending"  # not started by this sweep yet
+    QUEUED = "queued"  # Ray: submitted, no node has taken it yet
+    RUNNING = "running"
+    WAITING = "waiting"  # a retry whose run directory a lost attempt still holds
+    RETRYING = "retrying"  # failed (or its node was lost); queued again, resuming from its checkpoint
+    DONE = "done"
+    SKIPPED = "done (skipped)"  # finished before this sweep started
+    RECORDED = "done (recorded)"  # an earlier report's evaluations.csv records it at its budget (--skip-recorded)
+    FAILED = "failed"  # out of retries
+    CONFIG_ERROR = "config error"  # exit status 2: never retried
+    INTERRUPTED = "interrupted"  # the sweep was stopped while it ran; the next sweep resumes it
+
+    __str__ = str.__str__
+    __format__ = str.__format__
+
+    @property
+    def finished(self) -> bool:
+        return self in (Status.DONE, Status.SKIPPED, Status.RECORDED)
+
+
+@dataclasses.dataclass
+class TrialRecord:
+    """One trial of a sweep, as ``sweep.json`` holds it (:meth:`to_json`): where it runs, its status, and every
+    attempt (``history``: node, the step it started from and reached, how it ended) of this sweep and earlier
+    ones; ``attempts`` counts this sweep's."""
+
+    env: str
+    variant: str
+    seed: int
+    steps: int
+    run_dir: str
+    log: str
+    attempts: int = 0
+    status: Status = Status.PENDING
+    exit: int | str | None = None
+    history: list = dataclasses.field(default_factory=list)
+    final_eval: float | None = None
+    recorded_in: str | None = None
+    wall_s: float | None = None
+    node: str | None = None
+    retries_left: int | None = None
+
+    def to_json(self) -> dict:
+        """The ``sweep.json`` entry: every field, the optional ones (None until known) left out."""
+        d = dataclasses.asdict(self)
+        d["status"] = self.status.value
+        for k in ("final_eval", "recorded_in", "wall_s", "node", "retries_left"):
+            if d[k] is None:
+                del d[k]
+        return d
+
+
 def _previous_history(status_path: Path) -> dict:
     """{trial key: attempts} recorded by an earlier sweep of this experiment (its sweep.json), to continue."""
     try:
@@ -610,10 +667,10 @@ def _previous_history(status_path: Path) -> dict:
         return {}
 
 
-def _write_trial_file(exp: Experiment, t: Trial, rec: dict) -> None:
+def _write_trial_file(exp: Experiment, t: Trial, rec: TrialRecord) -> None:
     """``trial.json`` in the trial's run directory: which trial of which experiment it is, and its attempts
     (node, steps, outcome); not written into a directory that another process holds."""
-    rd = Path(rec["run_dir"])
+    rd = Path(rec.run_dir)
     if rd.is_dir() and rundir.holder(rd) is None:
         _write_json(
             rd / rundir.TRIAL_FILE,
@@ -623,8 +680,8 @@ def _write_trial_file(exp: Experiment, t: Trial, rec: dict) -> None:
                 "variant": t.variant,
                 "seed": t.seed,
                 "steps": t.config.steps,
-                "nodes": [h["node"] for h in rec["history"] if h.get("node")],
-                "attempts": rec["history"],
+                "nodes": [h["node"] for h in rec.history if h.get("node")],
+                "attempts": rec.history,
             },
         )
 
@@ -641,6 +698,10 @@ def _unit_holder(unit: list[Trial], exp_dir: Path) -> tuple[str, Path] | None:
     return None
 
 
+def _node_of(res: dict) -> dict:
+    return {k: res[k] for k in ("node", "node_ip", "host") if res.get(k)}
+
+
 def run_sweep(
     exp: Experiment,
     runs_dir: Path,
@@ -655,7 +716,7 @@ def run_sweep(
     heartbeat_s: float = 600.0,
     skip_recorded=(),
     resources=None,
-) -> dict:
+) -> dict[str, TrialRecord]:
     """Run every unfinished trial; returns {trial key: record}. Records are also kept in sweep.json.
 
     Each trial's start and end is printed, and every ``heartbeat_s`` seconds one line per running trial
@@ -686,48 +747,35 @@ def run_sweep(
     exp_dir = rundir.experiment_dir(runs_dir, exp.name)
     exp_dir.mkdir(parents=True, exist_ok=True)
     _save_experiment_copy(exp, exp_dir)
-    status_path = exp_dir / rundir.SWEEP_FILE
-    earlier = _previous_history(status_path)
-    records = {}
+    sched = Scheduler(exp, exp_dir, retries, quiet, heartbeat_s)
+    earlier = _previous_history(sched.status_path)
     todo = []
     for t in exp.trials:
         rd = t.run_dir(exp_dir)
-        rec = {
-            "env": t.env,
-            "variant": t.variant,
-            "seed": t.seed,
-            "steps": t.config.steps,
-            "run_dir": str(rd),
-            "log": str(_log_path(exp_dir, t)),
-            "attempts": 0,
-            "status": "pending",
-            "exit": None,
-            "history": earlier.get(t.key, []),
-        }
+        rec = TrialRecord(
+            t.env,
+            t.variant,
+            t.seed,
+            t.config.steps,
+            str(rd),
+            str(_log_path(exp_dir, t)),
+            history=earlier.get(t.key, []),
+        )
         if reached_step(rd) >= t.config.steps and rundir.is_run_dir(rd):
-            rec["status"] = "done (skipped)"
-            rec["final_eval"] = final_eval(rd)
+            rec.status, rec.final_eval = Status.SKIPPED, final_eval(rd)
         elif r := recorded_done(recorded, t):
-            rec.update(status="done (recorded)", final_eval=r["final_eval"], recorded_in=r["file"])
+            rec.status, rec.final_eval, rec.recorded_in = Status.RECORDED, r["final_eval"], r["file"]
         else:
             todo.append(t)
-        records[t.key] = rec
-    cluster = []
-
-    def save_status():
-        status = {"experiment": exp.name, "file": str(exp.path), "updated": time.strftime("%F %T")}
-        if cluster:
-            status["cluster"] = cluster
-        _write_json(status_path, {**status, "trials": records})
-
+        sched.records[t.key] = rec
     # units of work: one trial each, or (vectorize) the unfinished seeds of one task-variant together
-    queue = [[t] for t in todo]
+    sched.queue = [[t] for t in todo]
     if vectorize:
-        groups = {}
+        groups: dict = {}
         for t in todo:
             groups.setdefault((t.env, t.variant), []).append(t)
-        queue = list(groups.values())
-    save_status()
+        sched.queue = list(groups.values())
+    sched.save_status()
     if not quiet:
         print(
             f"sweep {exp.name}: {len(exp.trials)} trials, {len(exp.trials) - len(todo)} already done, "
@@ -735,19 +783,76 @@ def run_sweep(
             f"{', seeds vectorised' if vectorize else ''}); logs in {exp_dir / rundir.LOGS_DIR}",
             file=sys.stderr,
         )
-    if not todo:
-        return records
-    be = LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus, resources)
-    running = {}
-    started = {}
-    held_since = {}  # first trial of a unit -> when its run directory was first found held by another process
+    if todo:
+        sched.run(LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus, resources))
+    return sched.records
 
-    def submit(unit):
-        args, log = None, _log_path(exp_dir, unit[0])
+
+class Scheduler:
+    """Runs a sweep's units of work (one trial each, or the seeds of a task-variant together) on a backend:
+    submits what its capacity allows, records each outcome (retrying up to ``retries`` times), keeps
+    ``sweep.json`` and every ``trial.json`` current, prints progress, and on Ctrl-C or SIGTERM stops the
+    running trials after their checkpoint and records them as interrupted."""
+
+    def __init__(self, exp: Experiment, exp_dir: Path, retries: int, quiet: bool, heartbeat_s: float):
+        self.exp, self.exp_dir, self.retries, self.quiet, self.heartbeat_s = exp, exp_dir, retries, quiet, heartbeat_s
+        self.status_path = exp_dir / rundir.SWEEP_FILE
+        self.records: dict[str, TrialRecord] = {}
+        self.queue: list[list[Trial]] = []
+        self.running: dict = {}  # backend handle -> unit
+        self.started: dict[str, float] = {}  # trial key -> when its attempt was submitted
+        self.held_since: dict[str, float] = {}  # first trial of a unit -> when its run directory was found held
+        self.cluster: list = []
+        self.be = None
+
+    def _say(self, line: str) -> None:
+        if not self.quiet:
+            print(line, file=sys.stderr)
+
+    def save_status(self) -> None:
+        status = {"experiment": self.exp.name, "file": str(self.exp.path), "updated": time.strftime("%F %T")}
+        if self.cluster:
+            status["cluster"] = self.cluster
+        _write_json(self.status_path, {**status, "trials": {k: r.to_json() for k, r in self.records.items()}})
+
+    def run(self, be) -> None:
+        self.be = be
+        last_beat = time.time()
+        closed = False
+        try:
+            if isinstance(be, RayBackend) and be.cluster:
+                self.cluster[:] = be.check_storage(self.exp_dir, quiet=self.quiet)
+                self.save_status()
+            while self.queue or self.running:
+                holding = self.submit_ready()
+                self.save_status()
+                if not self.running:
+                    time.sleep(1.0)  # only units waiting for a lock are left
+                    continue
+                queued = self.note_landed()
+                finished = be.wait(timeout=2.0 if holding or queued else min(60.0, self.heartbeat_s))
+                if not self.quiet and time.time() - last_beat >= self.heartbeat_s:
+                    self.heartbeat()
+                    last_beat = time.time()
+                for handle, res in finished:
+                    retry = self.finish(handle, res)
+                    if retry:
+                        self.queue.append(retry)
+                    self.save_status()
+        except KeyboardInterrupt:
+            closed = True
+            self.interrupted()
+            raise
+        finally:
+            if not closed:
+                be.close()
+
+    def submit(self, unit: list[Trial]) -> None:
+        exp_dir, log = self.exp_dir, _log_path(self.exp_dir, unit[0])
         if len(unit) > 1:
             args = group_command(unit, exp_dir)
             if args is None:  # seeds in different states: run them apart
-                queue.extend([t] for t in unit)
+                self.queue.extend([t] for t in unit)
                 return
             log = _log_path(exp_dir, unit[0], group=True)
         else:
@@ -755,79 +860,73 @@ def run_sweep(
         if "--config" in args:
             write_trial_config(unit, exp_dir)
         for t in unit:
-            rec = records[t.key]
-            rec["attempts"] += 1
-            rec["status"] = "running" if be.capacity is not None else "queued"  # Ray: until a node takes it
-            rec["log"] = str(log)
-            started[t.key] = time.time()
+            rec = self.records[t.key]
+            rec.attempts += 1
+            rec.status = Status.RUNNING if self.be.capacity is not None else Status.QUEUED  # Ray: until a node takes it
+            rec.log = str(log)
+            self.started[t.key] = time.time()
             reached = reached_step(t.run_dir(exp_dir))
-            rec["history"].append({"attempt": rec["attempts"], "started": time.strftime("%F %T"), "from_step": reached})
-            if not quiet:
-                how = f"resume from step {reached}" if reached else "new"
-                again = f", attempt {rec['attempts']}" if rec["attempts"] > 1 else ""
-                print(f"{time.strftime('%H:%M:%S')} start {t.key} ({how}{again})", file=sys.stderr)
-        running[be.submit(args, log)] = unit
+            rec.history.append({"attempt": rec.attempts, "started": time.strftime("%F %T"), "from_step": reached})
+            how = f"resume from step {reached}" if reached else "new"
+            again = f", attempt {rec.attempts}" if rec.attempts > 1 else ""
+            self._say(f"{time.strftime('%H:%M:%S')} start {t.key} ({how}{again})")
+        self.running[self.be.submit(args, log)] = unit
 
-    def submit_ready() -> bool:
+    def submit_ready(self) -> bool:
         """Submit what the capacity allows; True when a unit is held back (its run directory still locked)."""
         deferred = []
-        while queue and (be.capacity is None or len(running) < be.capacity):
-            unit = queue.pop(0)
-            held = _unit_holder(unit, exp_dir)
+        while self.queue and (self.be.capacity is None or len(self.running) < self.be.capacity):
+            unit = self.queue.pop(0)
+            held = _unit_holder(unit, self.exp_dir)
             key = unit[0].key
             # Only a retry waits (its lost attempt may still be stopping); a first attempt on a directory held
             # by someone else is refused at once by the trial, which touches nothing.
-            retry = records[key]["attempts"] > 0
-            if held is not None and retry and time.time() - held_since.setdefault(key, time.time()) < LOCK_WAIT_S:
-                if records[key]["status"] != "waiting":
+            retry = self.records[key].attempts > 0
+            if held is not None and retry and time.time() - self.held_since.setdefault(key, time.time()) < LOCK_WAIT_S:
+                if self.records[key].status != Status.WAITING:
                     for t in unit:
-                        records[t.key]["status"] = "waiting"
-                    if not quiet:
-                        print(
-                            f"{time.strftime('%H:%M:%S')} wait {key}: {held[1]} is still held by process "
-                            f"{held[0] or '?'} (e.g. a lost attempt that has not stopped yet); it starts when that "
-                            f"lets go, or after {LOCK_WAIT_S:.0f} s",
-                            file=sys.stderr,
-                        )
+                        self.records[t.key].status = Status.WAITING
+                    self._say(
+                        f"{time.strftime('%H:%M:%S')} wait {key}: {held[1]} is still held by process "
+                        f"{held[0] or '?'} (e.g. a lost attempt that has not stopped yet); it starts when that "
+                        f"lets go, or after {LOCK_WAIT_S:.0f} s"
+                    )
                 deferred.append(unit)
                 continue
-            held_since.pop(key, None)
-            submit(unit)
-        queue[:0] = deferred
+            self.held_since.pop(key, None)
+            self.submit(unit)
+        self.queue[:0] = deferred
         return bool(deferred)
 
-    def finish(handle, res: dict) -> list[Trial]:
+    def finish(self, handle, res: dict) -> list[Trial]:
         """Record a finished unit; returns its trials to retry."""
-        unit = running.pop(handle)
-        rc = res.get("exit")
-        node = {k: res[k] for k in ("node", "node_ip", "host") if res.get(k)}
-        retry = []
+        unit = self.running.pop(handle)
+        rc, node, retry = res.get("exit"), _node_of(res), []
         for t in unit:
-            rec = records[t.key]
-            rd = Path(rec["run_dir"])
-            entry = rec["history"][-1]
+            rec = self.records[t.key]
+            rd = Path(rec.run_dir)
+            entry = rec.history[-1]
             entry.update(node, ended=time.strftime("%F %T"), step=reached_step(rd))
-            rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.time() - started[t.key], 1)
-            rec["exit"] = rc if rc is not None else res.get("error")
+            rec.wall_s = round((rec.wall_s or 0.0) + time.time() - self.started[t.key], 1)
+            rec.exit = rc if rc is not None else res.get("error")
             if node.get("node"):
-                rec["node"] = node["node"]
+                rec.node = node["node"]
             if rc is None:
                 entry["outcome"] = f"{'node lost' if res.get('lost') else 'task failed'}: {res.get('error')}"
             else:
                 entry["outcome"] = "done" if rc == 0 else f"exit {rc}"
             if rc == 0 and reached_step(rd) >= t.config.steps:
-                rec["status"] = "done"
-                rec["final_eval"] = final_eval(rd)
+                rec.status, rec.final_eval = Status.DONE, final_eval(rd)
             elif rc == EXIT_CONFIG:
-                rec["status"] = "config error"
-            elif rec["attempts"] <= retries:
-                rec["status"] = "retrying"
+                rec.status = Status.CONFIG_ERROR
+            elif rec.attempts <= self.retries:
+                rec.status = Status.RETRYING
                 retry.append(t)
             else:
-                rec["status"] = "failed"
-            rec["retries_left"] = max(0, retries + 1 - rec["attempts"])
-            _write_trial_file(exp, t, rec)
-            if not quiet:
+                rec.status = Status.FAILED
+            rec.retries_left = max(0, self.retries + 1 - rec.attempts)
+            _write_trial_file(self.exp, t, rec)
+            if not self.quiet:
                 what = f"exit {rc}" if rc is not None else entry["outcome"]
                 if res.get("lost"):
                     try:  # how long before the sweep heard of it the trial last wrote a metrics row
@@ -836,82 +935,57 @@ def run_sweep(
                     except OSError:
                         pass
                 on = _node_name(node) if node.get("node") else f"host {node.get('host', '?')}"
-                print(
-                    f"[{sum(r['status'].startswith('done') for r in records.values())}/{len(records)}] "
-                    f"{t.key}: {rec['status']} ({what}; on {on}"
-                    f", attempt {rec['attempts']} of at most {retries + 1}, from step {entry['from_step']} to "
-                    f"{entry['step']})",
-                    file=sys.stderr,
+                self._say(
+                    f"[{sum(r.status.finished for r in self.records.values())}/{len(self.records)}] "
+                    f"{t.key}: {rec.status} ({what}; on {on}"
+                    f", attempt {rec.attempts} of at most {self.retries + 1}, from step {entry['from_step']} to "
+                    f"{entry['step']})"
                 )
         return retry
 
-    def note_landed() -> bool:
+    def note_landed(self) -> bool:
         """Ray: a queued trial whose task has started on a node is running there; True while any still waits."""
         waiting = False
-        for handle, unit in running.items():
-            if records[unit[0].key]["status"] != "queued":
+        for handle, unit in self.running.items():
+            if self.records[unit[0].key].status != Status.QUEUED:
                 continue
-            info = be.where(handle)
-            if not info.get("node"):
+            node = _node_of(self.be.where(handle))
+            if not node.get("node"):
                 waiting = True
                 continue
-            node = {k: info[k] for k in ("node", "node_ip", "host") if info.get(k)}
             for t in unit:
-                rec = records[t.key]
-                rec.update(status="running", node=node["node"])
-                rec["history"][-1].update(node, running_since=time.strftime("%F %T"))
-                if not quiet:
-                    print(f"{time.strftime('%H:%M:%S')} running {t.key} on {_node_name(node)}", file=sys.stderr)
-            save_status()
+                rec = self.records[t.key]
+                rec.status, rec.node = Status.RUNNING, node["node"]
+                rec.history[-1].update(node, running_since=time.strftime("%F %T"))
+                self._say(f"{time.strftime('%H:%M:%S')} running {t.key} on {_node_name(node)}")
+            self.save_status()
         return waiting
 
-    def heartbeat():
-        for unit in running.values():
+    def heartbeat(self) -> None:
+        for unit in self.running.values():
             for t in unit:
-                step, ev = trial_progress(t.run_dir(exp_dir))
-                print(
+                step, ev = trial_progress(t.run_dir(self.exp_dir))
+                self._say(
                     f"{time.strftime('%H:%M:%S')} running {t.key}: step {step}/{t.config.steps}, last evaluation "
-                    f"{ev:.1f}, {(time.time() - started[t.key]) / 60:.0f} min",
-                    file=sys.stderr,
+                    f"{ev:.1f}, {(time.time() - self.started[t.key]) / 60:.0f} min"
                 )
 
-    last_beat = time.time()
-    closed = False
-    try:
-        if isinstance(be, RayBackend) and be.cluster:
-            cluster[:] = be.check_storage(exp_dir, quiet=quiet)
-            save_status()
-        while queue or running:
-            holding = submit_ready()
-            save_status()
-            if not running:
-                time.sleep(1.0)  # only units waiting for a lock are left
-                continue
-            queued = note_landed()
-            finished = be.wait(timeout=2.0 if holding or queued else min(60.0, heartbeat_s))
-            if not quiet and time.time() - last_beat >= heartbeat_s:
-                heartbeat()
-                last_beat = time.time()
-            for handle, res in finished:
-                retry = finish(handle, res)
-                if retry:
-                    queue.append(retry)
-                save_status()
-    except KeyboardInterrupt:
-        where = {h: be.where(h) for h in running}
-        closed = True
-        be.close()  # the running trials checkpoint and stop (Ray: up to 150 s)
-        for handle, unit in running.items():
-            node = {k: v for k, v in where[handle].items() if k in ("node", "node_ip", "host")}
+    def interrupted(self) -> None:
+        """Ctrl-C or SIGTERM: the running trials checkpoint and stop (Ray: up to 150 s); each is recorded as
+        interrupted (or done, if it finished before the stop reached it)."""
+        where = {h: self.be.where(h) for h in self.running}
+        self.be.close()
+        for handle, unit in self.running.items():
+            node = _node_of(where[handle])
             for t in unit:
-                rec = records[t.key]
-                rd = Path(rec["run_dir"])
-                entry = rec["history"][-1]
+                rec = self.records[t.key]
+                rd = Path(rec.run_dir)
+                entry = rec.history[-1]
                 entry.update(node, ended=time.strftime("%F %T"), step=reached_step(rd), outcome="stopped")
-                rec["status"] = "interrupted"
+                rec.status = Status.INTERRUPTED
                 pid = rundir.holder(rd)
                 if pid is None and entry["step"] >= t.config.steps:  # it finished before the stop reached it
-                    rec.update(status="done", final_eval=final_eval(rd))
+                    rec.status, rec.final_eval = Status.DONE, final_eval(rd)
                     entry["outcome"] = "done"
                 if pid is not None:  # its process did not stop in time: say so (the next sweep waits for it)
                     entry["outcome"] = f"stopped; still written by process {pid or '?'}"
@@ -920,31 +994,26 @@ def run_sweep(
                         f"{' on ' + _node_name(node) if node.get('node') else ''}; it stops at its next step",
                         file=sys.stderr,
                     )
-                _write_trial_file(exp, t, rec)
-        save_status()
-        raise
-    finally:
-        if not closed:
-            be.close()
-    return records
+                _write_trial_file(self.exp, t, rec)
+        self.save_status()
 
 
-def summary_table(records: dict) -> str:
+def summary_table(records: dict[str, TrialRecord]) -> str:
     rows = [("trial", "status", "attempts", "final eval", "wall s")]
     for key, r in records.items():
-        fe = r.get("final_eval")
+        fe = r.final_eval
         rows.append(
             (
                 key,
-                r["status"],
-                str(r["attempts"]),
+                str(r.status),
+                str(r.attempts),
                 "" if fe is None else f"{fe:.1f}",
-                "" if "wall_s" not in r else f"{r['wall_s']:.0f}",
+                "" if r.wall_s is None else f"{r.wall_s:.0f}",
             )
         )
     widths = [max(len(row[i]) for row in rows) for i in range(5)]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows)
 
 
-def failed(records: dict) -> list[str]:
-    return [k for k, r in records.items() if not r["status"].startswith("done")]
+def failed(records: dict[str, TrialRecord]) -> list[str]:
+    return [k for k, r in records.items() if not r.status.finished]

@@ -159,7 +159,7 @@ def stamp(frame: np.ndarray, text: str, font=None) -> np.ndarray:
 
 
 class Recorder:
-    """The ``on_frame`` hook of :func:`maxentdp.trainer.evaluate`: renders the given episodes (None = all),
+    """The ``on_frame`` hook of :func:`maxentdp.evaluation.evaluate`: renders the given episodes (None = all),
     each frame stamped with ``label``, the episode number and its running return."""
 
     def __init__(self, episodes=None, label: str = "", total: int | None = None):

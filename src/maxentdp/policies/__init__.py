@@ -24,7 +24,10 @@ batch of B states of size S and actions of size d in [-1, 1]:
     ``alpha``, given the ensemble's online and target parameters before this update:
     ``loss_fn(params) -> scalar`` is what the learner differentiates and descends, ``metrics`` a dict of
     named scalars reported with the update's. ``keys = (k_noise, k_candidates, k_subset)``; a policy
-    uses those it needs (the learner draws the same keys for every policy).
+    uses those it needs (the learner draws the same keys for every policy). A policy whose parameters
+    are a :class:`maxentdp.networks.NormMLP` (running statistics beside trained parameters) has
+    ``loss_fn(net) -> (scalar, new_stats)``: the learner differentiates with respect to ``net.params`` only
+    and stores the statistics.
 ``eval_action(params, critic_target, obs, key) -> a``
     The evaluation action for one observation (S,) -> (d,).
 """

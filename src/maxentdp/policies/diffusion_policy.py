@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from .. import diffusion as dfn
 from .. import networks as nets
+from .common import best_of
 
 
 class DiffusionPolicy:
@@ -126,10 +127,4 @@ class DiffusionPolicy:
 
     def eval_action(self, params, critic_target, obs, key):
         """Best of ``eval_candidates`` samples by min target Q (1: a plain sample). obs (S,) -> (d,)."""
-        C = self.cfg.eval_candidates
-        if C == 1:
-            return self.sample(params, obs[None], key)[0]
-        o = jnp.broadcast_to(obs, (C, obs.shape[-1]))
-        a = self.sample(params, o, key)
-        q = nets.critic_apply_factored(critic_target, o, a).min(axis=0)
-        return a[jnp.argmax(q)]
+        return best_of(self, params, critic_target, obs, key, self.cfg.eval_candidates)

@@ -26,24 +26,44 @@ class GaussianPolicy:
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
 
     def init(self, key):
-        return nets.mlp_init(key, (self.obs_dim, *self.cfg.actor_hidden, 2 * self.act_dim))
+        sizes = (self.obs_dim, *self.cfg.actor_hidden, 2 * self.act_dim)
+        return nets.norm_mlp_init(key, sizes) if self.cfg.actor_norm == "renorm" else nets.mlp_init(key, sizes)
 
-    def dist(self, params, obs):
-        """(mu, log std) of the pre-tanh Gaussian, log std squashed smoothly into its range (as in SBX/CleanRL)."""
-        out = nets.mlp_apply(params, obs, jax.nn.relu)
+    def dist(self, params, obs, train: bool = False):
+        """(mu, log std) of the pre-tanh Gaussian, log std squashed smoothly into its range (as in SBX/CleanRL).
+
+        With ``--actor-norm renorm`` the actor is a :class:`networks.NormMLP`, applied in inference mode
+        (running statistics); ``train=True`` applies it in training mode on the batch ``obs`` and also
+        returns the new running statistics (only the actor loss does).
+        """
+        new_stats = None
+        if isinstance(params, nets.NormMLP):
+            c = self.cfg
+            if train:
+                out, new_stats = nets.norm_mlp_train(
+                    params.params, params.stats, params.steps, obs, c.renorm_momentum, c.renorm_warmup
+                )
+            else:
+                out = nets.norm_mlp_inference(params.params, params.stats, obs)
+        else:
+            out = nets.mlp_apply(params, obs, jax.nn.relu)
         mu, log_std = jnp.split(out, 2, axis=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(log_std) + 1.0)
-        return mu, log_std
+        return (mu, log_std, new_stats) if train else (mu, log_std)
 
-    def rsample(self, params, obs, key):
-        """Reparameterised a = tanh(mu + std * z) and its exact log-density (change of variables)."""
-        mu, log_std = self.dist(params, obs)
+    @staticmethod
+    def _squash(mu, log_std, key):
+        """a = tanh(mu + std z), z ~ N(0, I), and its exact log-density (change of variables)."""
         z = jax.random.normal(key, mu.shape)
         u = mu + jnp.exp(log_std) * z
         a = jnp.tanh(u)
         logp = jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
         logp = logp - jnp.sum(2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
         return a, logp
+
+    def rsample(self, params, obs, key):
+        """Reparameterised a = tanh(mu + std * z) and its exact log-density (change of variables)."""
+        return self._squash(*self.dist(params, obs), key)
 
     def sample(self, params, obs, key):
         return self.rsample(params, obs, key)[0]
@@ -67,12 +87,17 @@ class GaussianPolicy:
         k_noise, _, k_sub = keys
 
         def loss_fn(params):
-            a, logp = self.rsample(params, obs, k_noise)
+            if isinstance(params, nets.NormMLP):  # training mode: the loss and the new running statistics
+                mu, log_std, stats = self.dist(params, obs, train=True)
+                a, logp = self._squash(mu, log_std, k_noise)
+            else:
+                a, logp = self.rsample(params, obs, k_noise)
             q = nets.q_min_subset(nets.critic_apply_factored(critic, obs, a), k_sub, self.cfg.critic_subset)
-            return jnp.mean(alpha * logp - q)
+            loss = jnp.mean(alpha * logp - q)
+            return (loss, stats) if isinstance(params, nets.NormMLP) else loss
 
-        # No QNE here: the column stays, at 0, so that both algorithms write the same metrics.
-        return loss_fn, {"train/qne_weight_max": jnp.asarray(0.0)}
+        # No QNE weights here, so no train/qne_weight_max: a policy reports only the metrics it has.
+        return loss_fn, {}
 
     def eval_action(self, params, critic_target, obs, key):
         """The mean action tanh(mu(s))."""

@@ -17,12 +17,12 @@ import numpy as np
 from .. import rundir
 from ..config import env_base_name
 from ..errors import ConfigError, RunDirError
-from ..logger import EVAL_COLUMNS
+from ..metric_names import EVAL_RETURN, RND_BONUS, UCB_BONUS
 
-EVAL_COL = EVAL_COLUMNS[0]  # "eval/return_mean"
+EVAL_COL = EVAL_RETURN
 ALPHA_COL = "temperature/alpha_ratio"
-RND_COL = "explore/rnd_bonus"
-UCB_COL = "explore/ucb_bonus"
+RND_COL = RND_BONUS
+UCB_COL = UCB_BONUS
 
 # The extension study's order of tasks and variants (table rows and figure legends).
 TASK_ORDER = ("HalfCheetah", "Swimmer", "Hopper", "Walker2d", "Ant", "Humanoid")
