@@ -17,6 +17,7 @@ drops the lock when the process dies, however it dies, so a SIGKILL never leaves
 from __future__ import annotations
 
 import csv
+import dataclasses
 import fcntl
 import json
 import math
@@ -150,6 +151,57 @@ _USES = {
 }
 
 
+@dataclasses.dataclass
+class RunManifest:
+    """A run directory's ``config.json``, written once per process that trains it (:func:`write_manifest`) and
+    read by :func:`read_manifest` alone. ``config``: the options as given (defaults that depend on other options,
+    such as ``buffer_size`` following ``--steps``, left unresolved, so that a resume may extend the run);
+    ``resolved``: what the run uses (``Config.resolved``); ``made_with``: the git commit, package versions and
+    machine (``provenance.provenance``), stored at the top level of the file beside the other keys."""
+
+    config: dict
+    resolved: dict
+    package_version: str
+    obs_dim: int
+    act_dim: int
+    jax_version: str
+    made_with: dict = dataclasses.field(default_factory=dict)
+
+    _KEYS = ("config", "resolved", "package_version", "obs_dim", "act_dim", "jax_version")
+
+    def to_json(self) -> dict:
+        return {**{k: getattr(self, k) for k in self._KEYS}, **self.made_with}
+
+    @classmethod
+    def from_json(cls, d: dict) -> RunManifest:
+        """The manifest of a parsed ``config.json``; KeyError or TypeError when it is not one (``config`` and
+        ``resolved`` must be objects; files of older versions may lack the other keys)."""
+        if not isinstance(d.get("config"), dict) or not isinstance(d.get("resolved", {}), dict):
+            raise TypeError("config.json's 'config' and 'resolved' must be JSON objects")
+        return cls(
+            d["config"],
+            d.get("resolved") or {},
+            d.get("package_version", ""),
+            d.get("obs_dim", 0),
+            d.get("act_dim", 0),
+            d.get("jax_version", ""),
+            {k: v for k, v in d.items() if k not in cls._KEYS},
+        )
+
+
+def write_manifest(run_dir: Path, manifest: RunManifest) -> None:
+    write_atomic(Path(run_dir) / CONFIG_FILE, json.dumps(manifest.to_json(), indent=1))
+
+
+def read_manifest(run_dir: Path) -> RunManifest:
+    """The manifest of ``run_dir/config.json``; OSError, ValueError (not JSON), KeyError or TypeError (not a
+    manifest) otherwise."""
+    d = json.loads((Path(run_dir) / CONFIG_FILE).read_text())
+    if not isinstance(d, dict):
+        raise TypeError("config.json is not a JSON object")
+    return RunManifest.from_json(d)
+
+
 def read_run_config(run_dir: Path, use: str = "resume"):
     """The :class:`~maxentdp.config.Config` that a run directory's config.json records (validated), or a
     RunDirError worded for ``use``: ``"resume"`` (``train --resume``), ``"eval"`` or ``"load"``."""
@@ -165,8 +217,7 @@ def read_run_config(run_dir: Path, use: str = "resume"):
         raise RunDirError(f"Run directory {run_dir} does not exist. Check the path. {fix}")
     path = run_dir / CONFIG_FILE
     try:
-        saved = json.loads(path.read_text())
-        cfg = Config.from_dict(saved["config"])
+        cfg = Config.from_dict(read_manifest(run_dir).config)
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise RunDirError(
             f"{run_dir} is not a maxentdp run directory ({path.name} is missing or unreadable: "

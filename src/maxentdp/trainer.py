@@ -35,8 +35,6 @@ from .replay import predicted_nbytes
 from .seat import Seat, env_transition, open_seat, plan_new, plan_resume, resume_seat, store_transition
 from .signals import Interrupted, StopSignals
 
-RUN_MARKER = rundir.CONFIG_FILE
-WALL_FILE = rundir.WALL_FILE
 #: Under --auto-alpha, a learned temperature below this fraction of its initial value draws one notice per seed
 #: and process: autotuning is removing the entropy term rather than settling (docs/algorithm.md §7).
 ALPHA_COLLAPSE = 1e-3
@@ -219,16 +217,11 @@ class Trainer:
             # Written only now, once a resumed checkpoint has loaded. "config" keeps the defaults that depend
             # on other fields unresolved (buffer_size follows --steps when a run is extended); "resolved" is
             # what this run uses.
-            info = {
-                "config": s.given.to_dict(),
-                "resolved": s.cfg.to_dict(),
-                "package_version": __version__,
-                "obs_dim": self.obs_dim,
-                "act_dim": self.act_dim,
-                "jax_version": jax.__version__,
-                **made_with,
-            }
-            rundir.write_atomic(s.run_dir / RUN_MARKER, json.dumps(info, indent=1))
+            manifest = rundir.RunManifest(
+                s.given.to_dict(), s.cfg.to_dict(), __version__, self.obs_dim, self.act_dim, jax.__version__, made_with
+            )
+            rundir.write_manifest(s.run_dir, manifest)
+            info = manifest.to_json()
             if s.resume_step is not None and not (s.run_dir / rundir.METRICS_FILE).exists():
                 warnings.warn(
                     f"{s.run_dir / rundir.METRICS_FILE} is missing (deleted or moved); a new one starts "

@@ -13,7 +13,8 @@ from .stats import mean_curve
 FIGURES = ("fig1_learning_curves", "fig2_ucb", "fig3_alpha_rnd")
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (the figures are written, never shown)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -36,7 +37,7 @@ def _steps_formatter():
 
 
 def _variant_colors(variants) -> dict[str, tuple]:
-    plt = _pyplot()
+    plt = pyplot()
     cmap = plt.get_cmap("tab10")
     ordered = sorted(set(variants), key=variant_key)
     return {v: cmap(i % 10) for i, v in enumerate(ordered)}
@@ -82,7 +83,7 @@ def _grid(plt, n: int, ncols_max: int = 3):
 
 
 def _save(fig, out_dir: Path, name: str) -> list[Path]:
-    plt = _pyplot()
+    plt = pyplot()
     paths = [out_dir / f"{name}.png", out_dir / f"{name}.pdf"]
     fig.tight_layout()
     for p in paths:
@@ -102,7 +103,7 @@ def _tasks(groups) -> list[str]:
 
 def figure_learning_curves(groups, out_dir: Path) -> list[Path]:
     """Figure 1: evaluation return vs steps, one subplot per task, one line per non-UCB variant."""
-    plt = _pyplot()
+    plt = pyplot()
     sel = {k: v for k, v in groups.items() if not any(r.is_ucb for r in v)}
     tasks = _tasks(sel)
     if not tasks:
@@ -120,7 +121,7 @@ def figure_learning_curves(groups, out_dir: Path) -> list[Path]:
 
 def figure_ucb(groups, out_dir: Path) -> list[Path]:
     """Figure 2: per task with a UCB variant, all variants' return (top) and the UCB bonus (bottom)."""
-    plt = _pyplot()
+    plt = pyplot()
     tasks = [t for t in _tasks(groups) if any(any(r.is_ucb for r in v) for (tt, _), v in groups.items() if tt == t)]
     if not tasks:
         return []
@@ -146,7 +147,7 @@ def figure_ucb(groups, out_dir: Path) -> list[Path]:
 
 def figure_alpha_rnd(groups, out_dir: Path) -> list[Path]:
     """Figure 3: α / authors' α for auto-alpha runs (left), the RND bonus for RND runs (right)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, (left, right) = plt.subplots(1, 2, figsize=(12.5, 4.4))
     tasks = _tasks(groups)
     cmap = plt.get_cmap("tab10")

@@ -220,9 +220,9 @@ def goals_covered(counts: dict[str, int], episodes: int, share: float = 0.10) ->
 
 def draw_figure(results: list[Result], path) -> Path:
     """One row per result: its rollouts over the distance cost's contours, then its actions at each state."""
-    from .figures import _pyplot
+    from .figures import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     env = MultiGoalEnv()
     n_states = max(len(r.states) for r in results)
     fig, axes = plt.subplots(

@@ -160,12 +160,12 @@ def load_run(run_dir: Path, runs_dir: Path) -> Run:
     """Read one run directory; never raises (an unusable run comes back with ``skip`` set)."""
     run = Run(path=run_dir, rel=str(run_dir.relative_to(runs_dir)) if run_dir != runs_dir else ".")
     try:
-        info = _read_json(run_dir / rundir.CONFIG_FILE)
-    except (OSError, ValueError) as e:
+        manifest = rundir.read_manifest(run_dir)
+    except (OSError, ValueError, KeyError, TypeError) as e:
         run.skip = f"{rundir.CONFIG_FILE} cannot be read ({e})"
         return run
-    resolved = info.get("resolved")
-    if not isinstance(resolved, dict) or "env" not in resolved:
+    resolved = manifest.resolved
+    if "env" not in resolved:
         run.skip = "config.json has no 'resolved' configuration with an 'env' (not written by `maxentdp train`)"
         return run
     trial = {}
@@ -179,8 +179,8 @@ def load_run(run_dir: Path, runs_dir: Path) -> Run:
     run.seed = resolved.get("seed", trial.get("seed"))
     run.steps = int(resolved.get("steps") or trial.get("steps") or 0)
     run.experiment = trial.get("experiment")
-    run.package_version = info.get("package_version")
-    machine = info.get("machine")
+    run.package_version = manifest.package_version or None
+    machine = manifest.made_with.get("machine")
     if isinstance(machine, dict) and machine.get("cpu"):
         run.machine = f"{machine['cpu']} ({machine.get('jax_backend', '?')})"
     if not (run_dir / rundir.METRICS_FILE).is_file():
