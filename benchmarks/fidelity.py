@@ -212,7 +212,7 @@ class Checkpoint(NamedTuple):
     obs_dim: int
     act_dim: int
     agent: Learner
-    meta: dict
+    meta: ckpt.CheckpointMeta
     state: object
     host: dict
 
@@ -245,7 +245,7 @@ class Fidelity:
             )
         c = load_checkpoint(run_dir, cfg)
         self.cfg, self.obs_dim, self.act_dim, self.agent, self.state = c.cfg, c.obs_dim, c.act_dim, c.agent, c.state
-        self.step = int(c.meta["step"])
+        self.step = c.meta.step
         idx = recent_indices(c.host["replay/obs"].shape[0], n_states, recent, seed)
         self.obs = jnp.asarray(c.host["replay/obs"][idx])
         self.replay_act = jnp.asarray(c.host["replay/action"][idx])

@@ -92,7 +92,7 @@ def main() -> None:
     sample = jax.jit(base.policy.sample)
     h0, se0 = sampled_entropy(sample, st.actor, test_obs, a.samples, 1000 * a.seed)
     print(
-        f"run {a.run_dir} | {cfg.env} | checkpoint step {meta['step']} | alpha {alpha:.4g} | batch {cfg.batch_size} | "
+        f"run {a.run_dir} | {cfg.env} | checkpoint step {meta.step} | alpha {alpha:.4g} | batch {cfg.batch_size} | "
         f"{test_obs.shape[0]} states x {a.samples} actions | sampled entropy at the checkpoint {h0:.3f} +- {se0:.3f} "
         f"(uniform {act_dim * np.log(2):.3f})",
         flush=True,
@@ -123,7 +123,7 @@ def main() -> None:
         out = {
             "run_dir": str(a.run_dir),
             "env": cfg.env,
-            "step": int(meta["step"]),
+            "step": meta.step,
             "alpha": alpha,
             "states": int(test_obs.shape[0]),
             "samples": a.samples,

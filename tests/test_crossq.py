@@ -200,7 +200,7 @@ def test_policy_delay_trains_the_actor_every_third_update_and_holds_its_metrics(
 def test_crossq_state_round_trips_through_a_checkpoint(tmp_path):
     agent = Learner(tiny(algo="sac", policy_delay=2), 3, 1)
     st, _ = agent.update(agent.init(jax.random.PRNGKey(0)), batch())
-    checkpoint.save(tmp_path, 1, st, {"x": np.zeros(1)}, {}, keep=1)
+    checkpoint.save(tmp_path, checkpoint.CheckpointMeta(1), st, {"x": np.zeros(1)}, keep=1)
     _, back, _ = checkpoint.load_latest(tmp_path, agent.init(jax.random.PRNGKey(1)))[:3]
     assert _leaves_equal(back, st)
 
@@ -235,7 +235,7 @@ def test_renorm_actor_trains_its_statistics_and_acts_with_them(tmp_path):
         x = nets.renorm_inference(st1.actor.params["norms"][i], st1.actor.stats[i], x) @ layer["kernel"] + layer["bias"]
         x = jax.nn.relu(x) if i < len(st1.actor.params["layers"]) - 1 else x
     np.testing.assert_allclose(np.asarray(mu), np.asarray(x[:, :1]), rtol=1e-5, atol=1e-6)
-    checkpoint.save(tmp_path, 1, st1, {"x": np.zeros(1)}, {}, keep=1)
+    checkpoint.save(tmp_path, checkpoint.CheckpointMeta(1), st1, {"x": np.zeros(1)}, keep=1)
     _, back, _ = checkpoint.load_latest(tmp_path, agent.init(jax.random.PRNGKey(1)))[:3]
     assert _leaves_equal(back, st1)
     with pytest.raises(ConfigError, match="actor-norm"):

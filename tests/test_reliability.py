@@ -229,22 +229,23 @@ def test_committed_format_1_checkpoint_still_loads(tmp_path):
     assert r["step"] == 60 and np.isfinite(r["return_mean"])
     old = ckpt.list_checkpoints(os.path.join(FIXTURE, "checkpoints"))[-1]
     meta = ckpt.read_meta(old)
-    assert meta["format_version"] == 1 and meta["package_version"]
+    assert meta.format_version == 1 and meta.package_version
     # the current code writes the fixture's run (tests/fixtures/make_fixture.py) in its own format and reads it back
     rd = tmp_path / "now"
     c = read_run_config(FIXTURE).resolved()
     train(c, rd, progress=False, quiet=True)
     new = ckpt.list_checkpoints(rd / "checkpoints")[-1]
     now = ckpt.read_meta(new)
-    assert now["format_version"] == ckpt.FORMAT_VERSION and now["step"] == 60
-    assert set(meta) <= set(now) and set(meta["host"]) <= set(now["host"])  # what format 1 holds is still written
+    assert now.format_version == ckpt.FORMAT_VERSION and now.step == 60
+    # what format 1 holds is still written
+    assert set(meta.to_json()) <= set(now.to_json()) and set(meta.host) <= set(now.host) and not meta.extra
     with np.load(old / "host.npz") as zo, np.load(new / "host.npz", allow_pickle=False) as zn:
         assert set(zo.files) <= set(zn.files)
         assert all(zo[k].dtype == zn[k].dtype and zo[k].shape == zn[k].shape for k in zo.files)
     info = json.loads((rd / "config.json").read_text())
     target = Learner(read_run_config(rd).resolved(), info["obs_dim"], info["act_dim"]).init(jax.random.PRNGKey(1))
     m, state, host = ckpt.load_latest(rd / "checkpoints", target)
-    assert m["step"] == 60 and serialization.to_bytes(state) == (new / "agent.msgpack").read_bytes()
+    assert m.step == 60 and serialization.to_bytes(state) == (new / "agent.msgpack").read_bytes()
     assert host["replay/obs"].shape == (60, info["obs_dim"])
     again = evaluate_run(rd, episodes=1)
     assert again["step"] == 60 and np.isfinite(again["return_mean"])
@@ -305,7 +306,7 @@ def test_a_checkpoint_holding_a_pickle_is_never_unpickled(tmp_path):
     target = serialization.msgpack_restore((good / "agent.msgpack").read_bytes())
     with pytest.warns(UserWarning, match="step_000000061 is unreadable.*allow_pickle"):
         loaded, _, host = ckpt.load_latest(rd / "checkpoints", target)
-    assert loaded["step"] == 60 and all(v.dtype != object for v in host.values())
+    assert loaded.step == 60 and all(v.dtype != object for v in host.values())
     assert not marker.exists()
     # the planted file does carry a live pickle: a loader that allowed pickles would have run it
     with np.load(planted / "host.npz", allow_pickle=True) as z:

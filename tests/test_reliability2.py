@@ -273,7 +273,7 @@ def test_environment_failing_mid_run_checkpoints_the_last_good_state(tmp_path, c
     assert f"checkpoint of the last good state (step {good}) was written" in err and "Traceback" not in err
     latest = ckpt.list_checkpoints(rd / "checkpoints")[-1]
     meta = ckpt.read_meta(latest)
-    assert meta["step"] == good and meta["host"]["t"] == good
+    assert meta.step == good and meta.host["t"] == good
     with np.load(latest / "host.npz") as z:  # the failing step's transition is not stored
         assert z["replay/reward"].shape == (good,)
     if call == "step":  # resumable (the fresh environment runs 60 more steps), even without metrics.csv
@@ -361,7 +361,7 @@ def test_eval_of_a_live_run_reads_the_checkpoint_that_replaced_a_pruned_one(tmp_
 
     monkeypatch.setattr(ckpt, "_load_one", pruned_while_read)
     meta, _, _ = ckpt.load_latest(rd / "checkpoints", target, with_host=False)
-    assert meta["step"] == 60 and not [w for w in recwarn if "unreadable" in str(w.message)]
+    assert meta.step == 60 and not [w for w in recwarn if "unreadable" in str(w.message)]
 
 
 def test_a_sweep_trial_on_a_held_directory_is_refused_untouched(tmp_path):

@@ -109,7 +109,7 @@ def test_an_observation_changing_shape_mid_run_checkpoints_and_exits_4(tmp_path,
     assert "returned an observation of shape (4,) and dtype float64" in err, err
     assert "has shape (3,) and dtype float32" in err and "at step 121: step() returned" in err
     assert "checkpoint of the last good state (step 120) was written" in err and no_traceback(err)
-    assert ckpt.read_meta(ckpt.list_checkpoints(rd / "checkpoints")[-1])["host"]["t"] == 120
+    assert ckpt.read_meta(ckpt.list_checkpoints(rd / "checkpoints")[-1]).host["t"] == 120
 
 
 def test_a_first_observation_of_the_wrong_shape_is_refused_before_anything_is_written(tmp_path, capsys):

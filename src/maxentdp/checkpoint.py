@@ -4,7 +4,8 @@ A checkpoint is a directory ``checkpoints/step_000012345/`` with
 
 * ``agent.msgpack`` - the whole :class:`~maxentdp.learner.AgentState` (flax.serialization msgpack),
 * ``host.npz``     - replay buffer and environment physics state (numpy, no pickle),
-* ``meta.json``    - format and package version, step, host RNG and counters, SHA-256 of both files.
+* ``meta.json``    - a :class:`CheckpointMeta`: format and package version, step, SHA-256 of both files, host
+  counters and RNG, the environment's state and the configuration that wrote it.
 
 It is written to a temporary directory, fsync-ed and renamed into place, so a crash during a save
 never touches the previous checkpoint. Loading verifies the checksums and falls back to the newest
@@ -13,6 +14,7 @@ valid checkpoint with a warning.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -31,6 +33,41 @@ FORMAT_VERSION = 1
 PREFIX = "step_"
 
 
+@dataclasses.dataclass
+class CheckpointMeta:
+    """A checkpoint's ``meta.json``: written by :func:`save` alone, read by :func:`read_meta` alone.
+
+    ``host``: the seed's host counters (``seat.HostCounters.to_meta``); ``rng``: the host RNG's bit-generator
+    state; ``env``: the environment's saved state (``envs.get_state``; empty when none was saved); ``config``: the
+    resolved configuration that wrote it (None in checkpoints older than that field); ``sha256``: of
+    ``agent.msgpack`` and ``host.npz``. Keys this version does not know are kept in ``extra``.
+    """
+
+    step: int
+    host: dict = dataclasses.field(default_factory=dict)
+    rng: dict | None = None
+    env: dict = dataclasses.field(default_factory=dict)
+    config: dict | None = None
+    format_version: int = FORMAT_VERSION
+    package_version: str = __version__
+    sha256: dict = dataclasses.field(default_factory=dict)
+    extra: dict = dataclasses.field(default_factory=dict)
+
+    _ORDER = ("format_version", "package_version", "step", "sha256", "host", "rng", "env", "config")
+
+    def to_json(self) -> dict:
+        """The file's object, keys in the order every version has written them (``config`` only when known)."""
+        d = {k: getattr(self, k) for k in self._ORDER}
+        if d["config"] is None:
+            del d["config"]
+        return {**d, **self.extra}
+
+    @classmethod
+    def from_json(cls, d: dict) -> CheckpointMeta:
+        known = {k: d[k] for k in cls._ORDER if k in d}
+        return cls(**known, extra={k: v for k, v in d.items() if k not in cls._ORDER})
+
+
 def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -42,9 +79,10 @@ def _write(path: Path, data: bytes) -> None:
         os.fsync(f.fileno())
 
 
-def save(ckpt_root: Path, step: int, agent_state, host_arrays: dict, host_meta: dict, keep: int) -> Path:
-    """Write checkpoint ``step`` atomically and prune to the ``keep`` newest. Returns its path."""
-    ckpt_root = Path(ckpt_root)
+def save(ckpt_root: Path, meta: CheckpointMeta, agent_state, host_arrays: dict, keep: int) -> Path:
+    """Write checkpoint ``meta.step`` atomically (``meta`` with the checksums of the files filled in) and prune
+    to the ``keep`` newest. Returns its path."""
+    ckpt_root, step = Path(ckpt_root), int(meta.step)
     final = ckpt_root / f"{PREFIX}{step:09d}"
     tmp = ckpt_root / f".tmp-{PREFIX}{step:09d}-{os.getpid()}"
     try:
@@ -58,14 +96,14 @@ def save(ckpt_root: Path, step: int, agent_state, host_arrays: dict, host_meta: 
         host_bytes = buf.getvalue()
         _write(tmp / "agent.msgpack", agent_bytes)
         _write(tmp / "host.npz", host_bytes)
-        meta = {
-            "format_version": FORMAT_VERSION,
-            "package_version": __version__,
-            "step": int(step),
-            "sha256": {"agent.msgpack": _sha(agent_bytes), "host.npz": _sha(host_bytes)},
-            **host_meta,
-        }
-        _write(tmp / "meta.json", json.dumps(meta, indent=1).encode())
+        meta = dataclasses.replace(
+            meta,
+            step=step,
+            format_version=FORMAT_VERSION,
+            package_version=__version__,
+            sha256={"agent.msgpack": _sha(agent_bytes), "host.npz": _sha(host_bytes)},
+        )
+        _write(tmp / "meta.json", json.dumps(meta.to_json(), indent=1).encode())
         if final.exists():  # re-saving the same step (e.g. a stop right after a periodic save)
             shutil.rmtree(final)
         os.rename(tmp, final)
@@ -100,17 +138,19 @@ def latest_step(ckpt_root: Path) -> int:
     return int(found[-1].name[len(PREFIX) :]) if found else 0
 
 
-def read_meta(path: Path) -> dict:
+def read_meta(path: Path) -> CheckpointMeta:
+    """The :class:`CheckpointMeta` of the checkpoint directory ``path``; ValueError when meta.json is not one,
+    CheckpointError when a newer format wrote it."""
     meta = json.loads((Path(path) / "meta.json").read_text())
-    fv = meta.get("format_version")
-    if not isinstance(fv, int):
-        raise ValueError("meta.json has no format_version")
+    fv = meta.get("format_version") if isinstance(meta, dict) else None
+    if not isinstance(fv, int) or not isinstance(meta.get("step"), int):
+        raise ValueError("meta.json has no format_version or step")
     if fv > FORMAT_VERSION:
         raise CheckpointError(
             f"Checkpoint {path} has format version {fv}, written by maxentdp {meta.get('package_version')}; this is "
             f"maxentdp {__version__}, which reads format {FORMAT_VERSION} and older. Upgrade maxentdp to load it."
         )
-    return meta
+    return CheckpointMeta.from_json(meta)
 
 
 def _flat(tree, prefix: str = "") -> dict:
@@ -142,7 +182,7 @@ def shape_problems(target_state, saved: dict) -> list[str]:
 def _load_one(path: Path, target_state, with_host: bool):
     meta = read_meta(path)
     agent_bytes = (path / "agent.msgpack").read_bytes()
-    if _sha(agent_bytes) != meta["sha256"]["agent.msgpack"]:
+    if _sha(agent_bytes) != meta.sha256["agent.msgpack"]:
         raise ValueError("agent.msgpack checksum mismatch")
     saved = serialization.msgpack_restore(agent_bytes)
     # Fields added to the state after a checkpoint was written, unused (None) by its configuration.
@@ -164,7 +204,7 @@ def _load_one(path: Path, target_state, with_host: bool):
     host = {}
     if with_host:
         host_bytes = (path / "host.npz").read_bytes()
-        if _sha(host_bytes) != meta["sha256"]["host.npz"]:
+        if _sha(host_bytes) != meta.sha256["host.npz"]:
             raise ValueError("host.npz checksum mismatch")
         with np.load(io.BytesIO(host_bytes), allow_pickle=False) as z:
             host = {k: z[k] for k in z.files}

@@ -25,11 +25,11 @@ class CheckpointError(UserError):
 
 class CheckpointMismatch(CheckpointError):
     """A valid checkpoint whose arrays do not fit the configuration it is loaded for (``problems``: the
-    arrays named, with both shapes); ``meta`` is the checkpoint's meta.json."""
+    arrays named, with both shapes); ``meta`` is the checkpoint's ``checkpoint.CheckpointMeta``."""
 
-    def __init__(self, message: str, path=None, meta: dict | None = None, problems: list | None = None):
+    def __init__(self, message: str, path=None, meta=None, problems: list | None = None):
         super().__init__(message)
-        self.path, self.meta, self.problems = path, meta or {}, problems or []
+        self.path, self.meta, self.problems = path, meta, problems or []
 
 
 class RenderError(UserError):

@@ -62,12 +62,12 @@ class Trained:
     cfg: Config
     agent: Learner
     state: AgentState
-    meta: dict
+    meta: ckpt.CheckpointMeta
     env: object
 
     @property
     def step(self) -> int:
-        return int(self.meta["step"])
+        return self.meta.step
 
 
 def load_trained(run_dir, use: str = "load", candidates: int | None = None, render: bool = False) -> Trained:
@@ -104,7 +104,7 @@ def load_trained(run_dir, use: str = "load", candidates: int | None = None, rend
     except BaseException:
         env.close()
         raise
-    theirs, ours = meta.get("config") or {}, cfg.to_dict()
+    theirs, ours = meta.config or {}, cfg.to_dict()
     foreign = [
         f"{k}: {ours[k]!r} in config.json, {theirs[k]!r} in the checkpoint"
         for k in ["seed", *structural_fields()]
@@ -112,7 +112,7 @@ def load_trained(run_dir, use: str = "load", candidates: int | None = None, rend
     ]
     if foreign:
         warnings.warn(
-            f"The checkpoint of step {meta['step']} in {root} was not written by the run that config.json "
+            f"The checkpoint of step {meta.step} in {root} was not written by the run that config.json "
             f"describes ({'; '.join(foreign)}); another run wrote into this directory. What follows uses "
             "that checkpoint.",
             stacklevel=3,

@@ -178,22 +178,22 @@ def resume_seat(seat: Seat, state_template, quiet: bool):
     try:
         meta, state, arrays = ckpt.load_latest(seat.run_dir / rundir.CHECKPOINTS_DIR, state_template)
     except CheckpointMismatch as e:
-        found = config_contradictions(seat.given, cfg, e.meta.get("config"))
-        raise _contradiction_error(seat.run_dir, e.meta.get("step", "?"), found or e.problems) from None
-    found = config_contradictions(seat.given, cfg, meta.get("config"))
+        found = config_contradictions(seat.given, cfg, e.meta.config)
+        raise _contradiction_error(seat.run_dir, e.meta.step, found or e.problems) from None
+    found = config_contradictions(seat.given, cfg, meta.config)
     if found:
-        raise _contradiction_error(seat.run_dir, meta["step"], found)
-    if cfg.steps < meta["host"]["t"]:
+        raise _contradiction_error(seat.run_dir, meta.step, found)
+    if cfg.steps < meta.host["t"]:
         raise ConfigError(
-            f"--steps={cfg.steps} is below the step {meta['host']['t']} the run already reached. "
+            f"--steps={cfg.steps} is below the step {meta.host['t']} the run already reached. "
             f"Pass a larger --steps to extend it (or leave --steps out to keep "
             f"{saved_steps(seat.run_dir)})."
         )
-    seat.h = HostCounters.from_meta(meta["host"])
-    seat.rng.bit_generator.state = meta["rng"]
+    seat.h = HostCounters.from_meta(meta.host)
+    seat.rng.bit_generator.state = meta.rng
     seat.replay.load_state_arrays(arrays)
     seat.obs = arrays["obs"]
-    if not envs.set_state(seat.env, meta["env"], arrays):
+    if not envs.set_state(seat.env, meta.env, arrays):
         warnings.warn(
             f"the checkpoint holds no state of {cfg.env} (it failed mid-step); the resumed run starts a new episode."
             if envs.supports_state(seat.env)

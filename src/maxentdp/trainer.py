@@ -437,14 +437,8 @@ class Trainer:
                 )
             env_meta, env_arrays = envs.get_state(s.env) if with_env else ({}, {})
             arrays = {**s.replay.state_arrays(), **env_arrays, "obs": s.obs}
-            ckpt.save(
-                s.run_dir / rundir.CHECKPOINTS_DIR,
-                s.h.t,
-                st,
-                arrays,
-                {"host": s.h.to_meta(), "rng": s.rng.bit_generator.state, "env": env_meta, "config": s.cfg.to_dict()},
-                self.cfg.keep_checkpoints,
-            )
+            meta = ckpt.CheckpointMeta(s.h.t, s.h.to_meta(), s.rng.bit_generator.state, env_meta, s.cfg.to_dict())
+            ckpt.save(s.run_dir / rundir.CHECKPOINTS_DIR, meta, st, arrays, self.cfg.keep_checkpoints)
         self.saved_t = self.t
 
     def stop(self, abandoned_eval: int | None = None) -> None:
