@@ -8,6 +8,7 @@ import os
 import warnings
 from pathlib import Path
 
+from . import rundir
 from .errors import RunDirError
 from .metric_names import RETIRED_COLUMNS
 
@@ -16,7 +17,7 @@ class MetricsLogger:
     """Appends rows with a fixed set of columns; on resume, drops rows after the checkpoint."""
 
     def __init__(self, run_dir: Path, columns: list[str], resume_step: int | None = None, tensorboard: bool = True):
-        self.path = Path(run_dir) / "metrics.csv"
+        self.path = Path(run_dir) / rundir.METRICS_FILE
         self.columns = ["step", *columns]
         if resume_step is not None and self.path.exists():
             self._truncate(resume_step)
@@ -32,7 +33,7 @@ class MetricsLogger:
             from tensorboardX import SummaryWriter
 
             kw = {"purge_step": resume_step + 1} if resume_step is not None else {}
-            self.tb = SummaryWriter(logdir=str(Path(run_dir) / "tb"), flush_secs=30, **kw)
+            self.tb = SummaryWriter(logdir=str(Path(run_dir) / rundir.TENSORBOARD_DIR), flush_secs=30, **kw)
 
     def _truncate(self, step: int) -> None:
         """Keep the header and complete rows with step <= ``step`` (drops torn lines), atomically.

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import rundir
 from .errors import ConfigError, RenderError
 
 #: Off-screen back ends tried, in order, when MUJOCO_GL is not set.
@@ -215,4 +216,4 @@ def due(t: int, steps: int, eval_every: int, video_every: int) -> bool:
 
 
 def video_path(run_dir: Path, t: int) -> Path:
-    return Path(run_dir) / "videos" / f"step_{t:09d}.mp4"
+    return Path(run_dir) / rundir.VIDEOS_DIR / f"step_{t:09d}.mp4"
