@@ -505,3 +505,16 @@ def test_evaluations_cli(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "missing.csv does not exist" in err and "Traceback" not in err
     assert not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
+
+
+def test_the_report_says_which_metrics_each_policy_writes(tmp_path):
+    """SAC has no QNE weights: its runs have no train/qne_weight_max column, and the report says so instead of
+    reading the absence as zeros."""
+    make_run(tmp_path / "runs", "a/maxentdp", evals_ending(10.0), env="Pendulum-v1", seed=0)
+    make_run(tmp_path / "runs", "a/sac", evals_ending(20.0), env="Pendulum-v1", seed=0, algo="sac")
+    text = Path(build_report(tmp_path / "runs", tmp_path / "out", figures=False)["report"]).read_text()
+    part = text[text.index("## Metrics by policy") :].split("\n\n")[1]
+    line = {ln.split("`")[1]: ln for ln in part.splitlines()}
+    assert "without" in line["--algo sac"] and "train/qne_weight_max" in line["--algo sac"]
+    # SAC always tunes its temperature; this MaxEntDP run does not, so it lacks that metric, and nothing else
+    assert line["--algo maxentdp"].split("): ")[-1] == "`temperature/alpha_loss`"

@@ -192,6 +192,29 @@ def _notes(runs: list[Run], groups, superseded=()) -> list[str]:
     return out + [""]  # (a task, variant and seed found twice is counted once: see "Superseded copies")
 
 
+def _metrics_by_policy(runs: list[Run]) -> list[str]:
+    """Which metric columns the runs of each policy (``--algo``) wrote values in: a policy writes only the metrics
+    it has, and an option's metrics only with it (docs/metrics.md), so a column one policy's runs lack is named,
+    not read as zeros."""
+    by: dict[str, list[Run]] = {}
+    for r in runs:
+        if r.source == "dir":
+            by.setdefault(str(r.resolved.get("algo", "maxentdp")), []).append(r)
+    if not by:
+        return []
+    cols = {a: set().union(*(set(r.series) for r in rs)) for a, rs in by.items()}
+    every = set.union(*cols.values())
+    out = ["## Metrics by policy", ""]
+    for a in sorted(by):
+        lacks = ", ".join(f"`{c}`" for c in sorted(every - cols[a]))
+        runs_n = f"{len(by[a])} run{'s' if len(by[a]) != 1 else ''}"
+        out.append(
+            f"- `--algo {a}` ({runs_n}): {len(cols[a])} metric columns"
+            + (f"; without (a metric of another policy or of an option these runs leave off): {lacks}" if lacks else "")
+        )
+    return out + [""]
+
+
 def build_report(
     runs_dir,
     out_dir,
@@ -323,6 +346,7 @@ def build_report(
         "",
         *(["## Steps to return", "", thr_md] if thresholds else []),
         *_figure_text(written, groups, figures),
+        *_metrics_by_policy(used),
         *_notes(runs, groups, superseded),
     ]
     report_md.write_text("\n".join(lines))
