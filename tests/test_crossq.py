@@ -240,3 +240,15 @@ def test_renorm_actor_trains_its_statistics_and_acts_with_them(tmp_path):
     assert _leaves_equal(back, st1)
     with pytest.raises(ConfigError, match="actor-norm"):
         validate(make_config("paper", actor_norm="renorm"))
+
+
+def test_a_sac_checkpoint_holding_a_retired_metric_resumes(tmp_path):
+    """Older versions held SAC's always-0 train/qne_weight_max among the actor metrics of --policy-delay > 1; such a
+    checkpoint still loads (the held metric is dropped), and the state's arrays are the checkpoint's."""
+    agent = Learner(tiny(algo="sac", policy_delay=3), 3, 1)
+    st, _ = agent.update(agent.init(jax.random.PRNGKey(0)), batch())
+    assert "train/qne_weight_max" not in st.actor_metrics
+    old = st.replace(actor_metrics={**st.actor_metrics, "train/qne_weight_max": jnp.asarray(0.0)})
+    checkpoint.save(tmp_path, checkpoint.CheckpointMeta(1), old, {"x": np.zeros(1)}, keep=1)
+    _, back, _ = checkpoint.load_latest(tmp_path, agent.init(jax.random.PRNGKey(1)))[:3]
+    assert _leaves_equal(back, st)

@@ -28,6 +28,7 @@ from flax import serialization
 
 from ._version import __version__
 from .errors import CheckpointError, CheckpointMismatch
+from .metric_names import RETIRED_COLUMNS
 
 FORMAT_VERSION = 1
 PREFIX = "step_"
@@ -185,10 +186,17 @@ def _load_one(path: Path, target_state, with_host: bool):
     if _sha(agent_bytes) != meta.sha256["agent.msgpack"]:
         raise ValueError("agent.msgpack checksum mismatch")
     saved = serialization.msgpack_restore(agent_bytes)
+    target_dict = serialization.to_state_dict(target_state)
     # Fields added to the state after a checkpoint was written, unused (None) by its configuration.
-    for name, value in serialization.to_state_dict(target_state).items():
+    for name, value in target_dict.items():
         if value is None and isinstance(saved, dict):
             saved.setdefault(name, None)
+    # Held actor metrics (--policy-delay > 1) that a policy no longer reports (metric_names.RETIRED_COLUMNS): only
+    # logged, never trained on, so dropped.
+    held, want = (saved.get("actor_metrics") if isinstance(saved, dict) else None), target_dict.get("actor_metrics")
+    if isinstance(held, dict) and isinstance(want, dict):
+        for k in [k for k in held if k not in want and k in RETIRED_COLUMNS]:
+            del held[k]
     problems = shape_problems(target_state, saved)
     if problems:  # a sound checkpoint (its checksum holds) of another configuration: no older one is tried
         raise CheckpointMismatch(
