@@ -17,6 +17,7 @@ from .config import Config, structural_fields, validate
 from .envs import EnvRaised, checked_obs, env_call
 from .errors import CheckpointError, EnvFailure, RunDirError
 from .learner import AgentState, Learner
+from .video import Recorder, check_output, make_render_env
 
 
 def evaluate(
@@ -96,7 +97,7 @@ def load_trained(run_dir, use: str = "load", candidates: int | None = None, rend
             f"first save, which comes after --checkpoint-every={cfg.checkpoint_every} steps. "
             f"{'Evaluate' if use == 'eval' else 'Load'} it once it has written one."
         )
-    env = envs.make_env(cfg.env) if not render else _video().make_render_env(cfg.env)
+    env = envs.make_env(cfg.env) if not render else make_render_env(cfg.env)
     try:
         obs_dim, act_dim = envs.env_dims(env)
         agent = Learner(cfg, obs_dim, act_dim)
@@ -126,7 +127,7 @@ def evaluate_run(
     """Evaluate the newest valid checkpoint of a run with the paper's protocol; ``video``: also render the
     episodes to this MP4 file (the returns are the same)."""
     if video is not None:
-        video = _video().check_output(video)
+        video = check_output(video)
     tr = load_trained(run_dir, "eval", candidates, render=video is not None)
     cfg, env = tr.cfg, tr.env
     n = cfg.eval_episodes if episodes is None else episodes
@@ -137,7 +138,7 @@ def evaluate_run(
             "Pass --episodes N to choose.",
             stacklevel=2,
         )
-    rec = None if video is None else _video().Recorder(None, f"step {tr.step}  ", total=n)
+    rec = None if video is None else Recorder(None, f"step {tr.step}  ", total=n)
     try:
         mean, std, length = evaluate(tr.agent, tr.state, env, n, cfg.seed, tr.step, on_frame=rec)
     except EnvRaised as e:
@@ -162,9 +163,3 @@ def evaluate_run(
     if rec is not None:
         out["video"] = str(rec.write(video))
     return out
-
-
-def _video():
-    from . import video
-
-    return video

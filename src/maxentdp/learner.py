@@ -459,7 +459,6 @@ class Learner:
         """An action for one observation (S,) -> (d,) outside training, a pure function to jit or vmap:
         ``candidates=None`` the evaluation action (as ``act_eval``), ``candidates=C`` the best of C policy
         samples by min target Q (1: one sample), for either policy (``maxentdp.load``'s ``act``)."""
-        with nets.matmul_precision(self.cfg.matmul_precision):
-            if candidates is None:
-                return self.policy.eval_action(st.actor, st.critic_target, obs, key)
-            return best_of(self.policy, st.actor, st.critic_target, obs, key, candidates)
+        if candidates is None:
+            return self._act_eval(st, obs, key)
+        return self._at_precision(best_of)(self.policy, st.actor, st.critic_target, obs, key, candidates)

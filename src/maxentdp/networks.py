@@ -436,10 +436,7 @@ def _norm_critic_head(critic: NormCritic, h0, act, loop: bool):
         n0 = jax.tree_util.tree_map(lambda x: x[-d:], p["norms"][0])
         a = renorm_inference(n0, jax.tree_util.tree_map(lambda x: x[-d:], st[0]), act)
         x = jax.nn.relu(matmul(a, p["layers"][0]["kernel"][-d:]) + h)
-        for i, layer in enumerate(p["layers"][1:], start=1):
-            x = matmul(renorm_inference(p["norms"][i], st[i], x), layer["kernel"]) + layer["bias"]
-            if i < len(p["layers"]) - 1:
-                x = jax.nn.relu(x)
-        return x[..., 0]
+        rest = {"layers": p["layers"][1:], "norms": p["norms"][1:]}
+        return norm_mlp_inference(rest, st[1:], x)[..., 0]
 
     return _map_members(one, critic.steps.shape[0], loop, critic.params, critic.stats, h0)

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RunDirError
+from .metric_names import EVAL_RETURN
 
 CONFIG_FILE = "config.json"  # marks a run directory (written by `maxentdp train`)
 METRICS_FILE = "metrics.csv"  # one row per logged step (logger.MetricsLogger)
@@ -713,6 +714,6 @@ def has_eval_row(run_dir: Path, step: int) -> bool:
     """Whether ``metrics.csv`` holds an evaluation row of ``step``."""
     try:
         with open(Path(run_dir) / METRICS_FILE, newline="") as f:
-            return any(r.get("step") == str(step) and r.get("eval/return_mean") for r in csv.DictReader(f))
+            return any(r.get("step") == str(step) and r.get(EVAL_RETURN) for r in csv.DictReader(f))
     except OSError:
         return False

@@ -29,6 +29,7 @@ from .rundir import (
     seed_dir,
     seed_group,
 )
+from .video import make_render_env
 
 
 @dataclasses.dataclass
@@ -133,7 +134,7 @@ def open_seat(given: Config, run_dir: Path) -> Seat:
     except ConfigError:
         env.close()
         raise
-    eval_env = envs.make_env(cfg.env) if not cfg.video_every else _render_env(cfg.env)
+    eval_env = envs.make_env(cfg.env) if not cfg.video_every else make_render_env(cfg.env)
     return Seat(
         given,
         cfg,
@@ -245,9 +246,3 @@ def store_transition(s: Seat, action, transition: tuple, t: int) -> None:
         h.ep_return, h.ep_length = 0.0, 0
         s.obs = reset_obs
     h.t = t + 1
-
-
-def _render_env(env_id: str):
-    from . import video
-
-    return video.make_render_env(env_id)

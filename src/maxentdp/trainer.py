@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import checkpoint as ckpt
-from . import envs, rundir
+from . import envs, rundir, video
 from ._version import __version__
 from .config import Config, reference_temperature, validate
 from .envs import EnvRaised
@@ -392,7 +392,7 @@ class Trainer:
         cfg, seats = self.cfg, self.seats
         results, recs = [], []
         for i, s in enumerate(seats):
-            rec = _video().Recorder([0], f"step {t}  ") if _video_due(cfg, t) else None
+            rec = video.Recorder([0], f"step {t}  ") if _video_due(cfg, t) else None
             recs.append(rec)
             try:
                 results.append(
@@ -417,7 +417,7 @@ class Trainer:
             s.h.last_eval = mean
             s.logger.log(t, dict(zip(EVAL_COLUMNS, (mean, std, length))))
             if rec is not None:
-                s.logger.video(t, rec.write(_video().video_path(s.run_dir, t)))
+                s.logger.video(t, rec.write(video.video_path(s.run_dir, t)))
         self._note_wall()
         for s in seats:
             rundir.append_wall(s.run_dir, t, s.h.wall_s)
@@ -542,12 +542,6 @@ class Trainer:
         ) from None
 
 
-def _video():
-    from . import video
-
-    return video
-
-
 def _tracking():
     from . import tracking
 
@@ -555,4 +549,4 @@ def _tracking():
 
 
 def _video_due(cfg: Config, t: int) -> bool:
-    return bool(cfg.video_every) and _video().due(t, cfg.steps, cfg.eval_every, cfg.video_every)
+    return bool(cfg.video_every) and video.due(t, cfg.steps, cfg.eval_every, cfg.video_every)

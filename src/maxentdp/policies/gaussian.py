@@ -29,27 +29,29 @@ class GaussianPolicy:
         sizes = (self.obs_dim, *self.cfg.actor_hidden, 2 * self.act_dim)
         return nets.norm_mlp_init(key, sizes) if self.cfg.actor_norm == "renorm" else nets.mlp_init(key, sizes)
 
-    def dist(self, params, obs, train: bool = False):
-        """(mu, log std) of the pre-tanh Gaussian, log std squashed smoothly into its range (as in SBX/CleanRL).
+    def _net(self, params, obs, train: bool = False):
+        """The MLP's output (mu and the raw log std) and, for a :class:`networks.NormMLP` in training mode, the new
+        running statistics (else None). With ``--actor-norm renorm`` the actor is a ``NormMLP``, applied in
+        inference mode (running statistics) unless ``train`` (the actor loss: the batch ``obs``'s statistics)."""
+        if not isinstance(params, nets.NormMLP):
+            return nets.mlp_apply(params, obs, jax.nn.relu), None
+        c = self.cfg
+        if train:
+            return nets.norm_mlp_train(
+                params.params, params.stats, params.steps, obs, c.renorm_momentum, c.renorm_warmup
+            )
+        return nets.norm_mlp_inference(params.params, params.stats, obs), None
 
-        With ``--actor-norm renorm`` the actor is a :class:`networks.NormMLP`, applied in inference mode
-        (running statistics); ``train=True`` applies it in training mode on the batch ``obs`` and also
-        returns the new running statistics (only the actor loss does).
-        """
-        new_stats = None
-        if isinstance(params, nets.NormMLP):
-            c = self.cfg
-            if train:
-                out, new_stats = nets.norm_mlp_train(
-                    params.params, params.stats, params.steps, obs, c.renorm_momentum, c.renorm_warmup
-                )
-            else:
-                out = nets.norm_mlp_inference(params.params, params.stats, obs)
-        else:
-            out = nets.mlp_apply(params, obs, jax.nn.relu)
+    @staticmethod
+    def _head(out):
+        """(mu, log std) from the MLP's output, log std squashed smoothly into its range (as in SBX/CleanRL)."""
         mu, log_std = jnp.split(out, 2, axis=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(log_std) + 1.0)
-        return (mu, log_std, new_stats) if train else (mu, log_std)
+        return mu, log_std
+
+    def dist(self, params, obs):
+        """(mu, log std) of the pre-tanh Gaussian (inference mode for a renormalised actor)."""
+        return self._head(self._net(params, obs)[0])
 
     @staticmethod
     def _squash(mu, log_std, key):
@@ -87,14 +89,12 @@ class GaussianPolicy:
         k_noise, _, k_sub = keys
 
         def loss_fn(params):
-            if isinstance(params, nets.NormMLP):  # training mode: the loss and the new running statistics
-                mu, log_std, stats = self.dist(params, obs, train=True)
-                a, logp = self._squash(mu, log_std, k_noise)
-            else:
-                a, logp = self.rsample(params, obs, k_noise)
+            norm = isinstance(params, nets.NormMLP)  # training mode: the loss and the new running statistics
+            out, stats = self._net(params, obs, train=norm)
+            a, logp = self._squash(*self._head(out), k_noise)
             q = nets.q_min_subset(nets.critic_apply_factored(critic, obs, a), k_sub, self.cfg.critic_subset)
             loss = jnp.mean(alpha * logp - q)
-            return (loss, stats) if isinstance(params, nets.NormMLP) else loss
+            return (loss, stats) if norm else loss
 
         # No QNE weights here, so no train/qne_weight_max: a policy reports only the metrics it has.
         return loss_fn, {}
