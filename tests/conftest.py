@@ -1,3 +1,4 @@
+import dataclasses
 import os
 import shutil
 import sys
@@ -67,6 +68,16 @@ TINY_NETS = dict(
     logprob_steps=4,
     diffusion_steps=5,
 )
+
+
+def for_sac(options: dict) -> dict:
+    """``options`` without those the diffusion policy alone reads: ``--algo sac`` refuses them when given."""
+    from maxentdp.policies.diffusion_options import DiffusionOptions
+
+    own = {f.name for f in dataclasses.fields(DiffusionOptions)}
+    return {k: v for k, v in options.items() if k not in own}
+
+
 # ... with tiny budgets: the trainer is exercised end to end in seconds (keyword form, for `make_config`).
 TINY = dict(
     TINY_NETS,

@@ -303,6 +303,9 @@ RELATION_CASES = [
     (["--logprob-rule", "exact"], "logprob_rule", "--logprob-rule='exact': the exact density is the deterministic"),
     (["--actor-norm", "renorm"], "actor_norm", "--actor-norm='renorm': batch renormalisation is built for"),
 ]
+#: Rules that an option given explicitly meets first as an option of another policy (config.check_policy_options):
+#: on the command line they read so; from a file or an experiment's shared options, as RELATIONS says.
+OTHER_POLICY = {"actor_norm": "--actor-norm='renorm': it is an option of --algo sac only, and --algo is maxentdp"}
 
 BAD = [
     (["--env", "NoSuchEnv-v9"], "Unknown environment id"),
@@ -320,7 +323,9 @@ BAD = [
     (["--rnd-coef", "-0.1"], "--rnd-coef=-0.1"),
     (["--ucb-coef", "-1"], "--ucb-coef=-1"),
     (["--target-entropy", "nan"], "--target-entropy=nan"),
-    *[(argv, msg) for argv, _, msg in RELATION_CASES],
+    *[(argv, OTHER_POLICY.get(name, msg)) for argv, name, msg in RELATION_CASES],
+    (["--algo", "sac", "--qne-candidates", "64"], "--qne-candidates=64: it is an option of --algo maxentdp only"),
+    (["--algo", "sac", "--sampler", "ddim"], "Drop --sampler, or train with --algo maxentdp."),
 ]
 
 

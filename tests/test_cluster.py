@@ -322,15 +322,29 @@ def test_a_node_lost_mid_trial_resumes_on_the_survivor(cluster, reference, tmp_p
     )
     try:
 
-        def on_second_node_after_a_checkpoint():
+        def stopped_on_second_node_after_a_checkpoint():
+            # A tiny trial ends seconds after its first checkpoint on an idle machine: it is stopped (SIGSTOP)
+            # before its progress is read, so that the node is surely lost while the trial is midway. The node
+            # is then killed as a whole (raylet, workers, the stopped trial: SIGKILL); a raylet killed alone
+            # would orphan the stopped trial's process group, and the kernel would wake it with SIGHUP.
             for k in KEYS[:2]:
-                steps = checkpoint_steps(run_dir(runs, k)) if run_dir(runs, k).is_dir() else []
-                if where(runs, k).get("node") == lost_node and steps and steps[-1] < STEPS:
+                pid = rundir.holder(run_dir(runs, k)) if where(runs, k).get("node") == lost_node else None
+                if not pid:
+                    continue
+                try:
+                    os.kill(int(pid), signal.SIGSTOP)
+                except OSError:
+                    continue
+                steps = checkpoint_steps(run_dir(runs, k))
+                if steps and steps[-1] < STEPS:
                     return k
+                os.kill(int(pid), signal.SIGCONT)
             return None
 
-        key = wait_until(on_second_node_after_a_checkpoint, GUARD_S, "a trial's checkpoint on the second node", p)
-        cluster.kill_raylet("second_node")
+        key = wait_until(
+            stopped_on_second_node_after_a_checkpoint, GUARD_S, "a trial's checkpoint on the second node", p
+        )
+        cluster.kill_node("second_node")
         killed = time.time()
         assert p.wait(timeout=GUARD_S) == 0, err.read_text()
     finally:

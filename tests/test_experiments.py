@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from maxentdp import experiments
-from maxentdp.cli import _config_file, build_parser, main
+from maxentdp import api, experiments
+from maxentdp.cli import build_parser, main
 from maxentdp.config import Config, make_config
 from maxentdp.errors import ConfigError
 
@@ -86,11 +86,11 @@ def test_overrides_and_only():
 
 
 def train_config(*argv) -> Config:
-    """The configuration `maxentdp train ARGV` starts a new run with (what the command line's dispatch does)."""
+    """The configuration `maxentdp train ARGV` starts a new run with (the command line passes its options to
+    the Python API's train, which builds it with configure's path)."""
     args = build_parser().parse_args(["train", *argv])
     given = {k: v for k, v in vars(args).items() if k in Config.__dataclass_fields__ and k != "preset"}
-    preset, given = _config_file(args, given)
-    return make_config(preset, **given)
+    return api.configure(preset=getattr(args, "preset", None), config=args.config, seeds=args.seeds, **given)
 
 
 def test_config_file_reproduces_the_config(tmp_path):
@@ -105,9 +105,9 @@ def test_config_file_reproduces_the_config(tmp_path):
     # options given on the command line override the file's; --seeds replaces its seed; --preset names the preset
     t = experiments.load("mujoco-100k", only=["Hopper-v5/sac"]).trials[1]
     experiments.write_config_file(t.config, f)
-    cfg = train_config("--config", str(f), "--steps", "777", "--rnd")
-    assert (cfg.steps, cfg.rnd, cfg.seed, cfg.algo, cfg.preset) == (777, True, t.seed, "sac", "lite")
-    assert cfg == dataclasses.replace(t.config, steps=777, rnd=True)
+    cfg = train_config("--config", str(f), "--steps", "7777", "--rnd")
+    assert (cfg.steps, cfg.rnd, cfg.seed, cfg.algo, cfg.preset) == (7777, True, t.seed, "sac", "lite")
+    assert cfg == dataclasses.replace(t.config, steps=7777, rnd=True)
     assert train_config("--config", str(f), "--seeds", "3,4").seed == make_config("lite").seed
     assert train_config("--config", str(f), "--preset", "fast").preset == "fast"
     # a subset of options, on top of the preset (given in the file or on the command line), and a run's config.json

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import maxentdp
-from conftest import TINY
+from conftest import TINY, for_sac
 from maxentdp import cli
 from maxentdp.multigoal import ENV_ID, GOALS, HORIZON, MultiGoalEnv, goal_label
 from maxentdp.report import multigoal as mg
@@ -163,7 +163,7 @@ def tiny_runs(tmp_path_factory):
     kw = dict(TINY, env=ENV_ID, steps=150, eval_every=150, checkpoint_every=150)
     maxentdp.train(preset="fast", run_dir=env_dir / "maxentdp" / "seed0", seed=0, progress=False, quiet=True, **kw)
     maxentdp.train(
-        preset="fast", run_dir=env_dir / "sac" / "seed0", seed=0, algo="sac", progress=False, quiet=True, **kw
+        preset="fast", run_dir=env_dir / "sac" / "seed0", seed=0, algo="sac", progress=False, quiet=True, **for_sac(kw)
     )
     return root
 

@@ -1,7 +1,8 @@
 """maxentdp: online maximum-entropy RL with diffusion policies (MaxEntDP) in JAX.
 
 From Python: ``maxentdp.train(env=..., preset=..., steps=..., run_dir=...)`` trains a run (the command
-line's options, with underscores) and ``policy = maxentdp.load(RUN_DIR)`` loads its newest checkpoint;
+line's options, with underscores; ``maxentdp.configure(...)`` returns the checked configuration it would use)
+and ``policy = maxentdp.load(RUN_DIR)`` loads its newest checkpoint;
 ``policy.act(obs)`` acts (see :mod:`maxentdp.api`). Both import JAX only when called, so ``import maxentdp``
 and ``maxentdp --help`` do not; the host loop itself is :mod:`maxentdp.trainer`.
 """
@@ -25,6 +26,13 @@ def train(env=None, **options):
     from .api import train as _train
 
     return _train(env, **options)
+
+
+def configure(env=None, **options):
+    """The configuration :func:`train` would start a new run with, checked; see :func:`maxentdp.api.configure`."""
+    from .api import configure as _configure
+
+    return _configure(env, **options)
 
 
 def load(run_dir, seed: int = 0):

@@ -15,24 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config, make_config
+from .config import Config, check_policy_options, make_config
 from .errors import ConfigError
+from .options import WrongType, coerce, expected
 
 _HINTS = typing.get_type_hints(Config)
 _OPTIONS = {f.name for f in dataclasses.fields(Config)} - {"preset"}
 
 
-def _kind(tp) -> tuple[object, bool]:
-    """(base type, None allowed) of a Config field's annotation."""
-    if typing.get_origin(tp) is typing.Union:
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return args[0], True
-    return tp, False
-
-
 def check_options(options: dict) -> dict:
-    """Options of ``maxentdp train`` given as Python values -> Config fields; unknown names and values
-    of the wrong type are refused with one paragraph (the values themselves by :func:`config.validate`)."""
+    """Options of ``maxentdp train`` given as Python values -> Config fields, through ``options.coerce`` (the
+    one path every option value takes); unknown names and values of the wrong type are refused with one
+    paragraph (the values themselves by :func:`config.validate`)."""
     out = {}
     for name, v in options.items():
         if name not in _OPTIONS:
@@ -42,28 +36,13 @@ def check_options(options: dict) -> dict:
                 f"Unknown option {name!r}.{hint} The options are those of `maxentdp train --help`, "
                 "written with underscores (e.g. auto_alpha=True, eval_every=2000)."
             )
-        tp, nullable = _kind(_HINTS[name])
-        opt = f"--{name.replace('_', '-')}"
-        if v is None and nullable:
-            out[name] = None
-            continue
-        if tp is tuple:
-            ok = isinstance(v, (tuple, list)) and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
-            want, v = "a list of integers such as (256, 256)", tuple(v) if isinstance(v, (tuple, list)) else v
-        elif tp is bool:
-            ok, want = isinstance(v, (bool, np.bool_)), "True or False"
-            v = bool(v) if ok else v
-        elif tp is int:
-            ok, want = isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)), "an integer"
-            v = int(v) if ok else v
-        elif tp is float:
-            ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
-            want, v = "a number", float(v) if ok else v
-        else:
-            ok, want = isinstance(v, str), "a string"
-        if not ok:
-            raise ConfigError(f"Invalid {name}={v!r} ({opt}): expected {want}{' or None' if nullable else ''}.")
-        out[name] = v
+        try:
+            out[name] = coerce(_HINTS[name], v)
+        except WrongType as e:
+            opt = f"--{name.replace('_', '-')}"
+            raise ConfigError(
+                f"Invalid {name}={v!r} ({opt}): expected {expected(e.kind)}{' or None' if e.nullable else ''}."
+            ) from None
     return out
 
 
@@ -85,53 +64,109 @@ def _trainer():
     return trainer
 
 
+def configure(env: str | None = None, *, preset: str | None = None, config=None, seeds=None, **options) -> Config:
+    """The configuration :func:`train` would start a new run with, checked as it checks it (nothing is written and
+    JAX is not imported): ``preset`` (default ``paper``, or the configuration file's), the options of the file
+    ``config`` under those given here, and ``seeds`` (a file's ``seed`` gives way to them)."""
+    _check_path("config", config)
+    if seeds is not None:
+        from .rundir import parse_seeds
+
+        parse_seeds(seeds)
+    if env is not None:
+        options["env"] = env
+    cfg = _configure(check_options(options), preset, config, seeds)
+    from .config import validate
+
+    validate(cfg)
+    return cfg
+
+
+def _configure(given: dict, preset, config, seeds, cli: bool = False) -> Config:
+    """A new run's configuration from the options given explicitly (``given``, already through
+    :func:`check_options`), the preset and the ``--config`` file; options only another policy reads are refused."""
+    if seeds is not None and "seed" in given:
+        raise ConfigError(
+            "Give either --seed (one run) or --seeds (several at once), not both."
+            if cli
+            else "Give either seed (one run) or seeds (several at once), not both."
+        )
+    file_options = {}
+    if config is not None:
+        from .experiments import read_config_file
+
+        file_options = read_config_file(config)
+        if seeds is not None:
+            file_options.pop("seed", None)
+    file_preset = file_options.pop("preset", "paper")
+    preset = preset or file_preset
+    cfg = make_config(preset, **{**file_options, **given})
+    check_policy_options(given, cfg.algo, preset)
+    return cfg
+
+
 def train(
     env: str | None = None,
     *,
-    preset: str = "paper",
+    preset: str | None = None,
+    config=None,
     run_dir=None,
     resume=None,
     overwrite: bool = False,
     seeds=None,
     progress: bool = True,
     quiet: bool = False,
+    _spelling: str = "python",
     **options,
 ) -> dict:
-    """Train a run as ``maxentdp train`` does and return its summary.
+    """Train a run as ``maxentdp train`` does (the command line calls this function) and return its summary.
 
-    ``env``, ``preset``, ``run_dir``, ``overwrite``, ``seeds`` and every other option of the command line
-    (underscored: ``steps=10000``, ``auto_alpha=True``) mean what they mean there; ``resume=RUN_DIR``
-    continues a run (only the options ``--resume`` allows may then be given). The result holds
-    ``run_dir`` (pass it to :func:`load`), ``steps`` and ``last_eval_return`` (and, with ``seeds``,
-    ``run_dirs`` and ``last_eval_returns``). Bad input raises :class:`maxentdp.errors.UserError` with the
-    command line's message; a SIGINT/SIGTERM/SIGHUP writes a checkpoint, restores the caller's signal
-    handlers and raises ``maxentdp.signals.Interrupted``, a ``KeyboardInterrupt``.
+    ``env``, ``preset`` (default ``paper``, or the configuration file's), ``config`` (the path of a
+    ``--config`` file: its options, under those given here), ``run_dir``, ``overwrite``, ``seeds`` and every
+    other option of the command line (underscored: ``steps=10000``, ``auto_alpha=True``) mean what they mean
+    there; ``resume=RUN_DIR`` continues a run (only the options ``--resume`` allows may then be given). The
+    result holds ``run_dir`` (pass it to :func:`load`), ``steps`` and ``last_eval_return`` (and, with
+    ``seeds``, ``run_dirs`` and ``last_eval_returns``). Bad input raises :class:`maxentdp.errors.UserError` with
+    the command line's message, before JAX is imported; a SIGINT/SIGTERM/SIGHUP writes a checkpoint, restores
+    the caller's signal handlers and raises ``maxentdp.signals.Interrupted``, a ``KeyboardInterrupt``.
     """
-    for name, v in (("run_dir", run_dir), ("resume", resume)):
+    from . import rundir
+
+    for name, v in (("run_dir", run_dir), ("resume", resume), ("config", config)):
         _check_path(name, v)
     if not isinstance(overwrite, (bool, np.bool_)):
         raise ConfigError(f"Invalid overwrite={overwrite!r}: expected True or False.")
     if seeds is not None:
-        from .rundir import parse_seeds
-
-        parse_seeds(seeds)  # a string such as "0,1" is refused, not read character by character
+        rundir.parse_seeds(seeds)  # a string such as "0,1" is refused, not read character by character
     if env is not None:
         options["env"] = env
     given = check_options(options)
-    _t = _trainer()
+    cli = _spelling == "cli"  # the command line calls this function: its messages name its flags
     if resume is not None:
         if run_dir is not None and str(run_dir) != str(resume):
-            raise ConfigError("Give the run directory once: train(resume=RUN_DIR) (without run_dir).")
+            raise ConfigError(
+                "Give the run directory once: `maxentdp train --resume RUN_DIR` (without --run-dir)."
+                if cli
+                else "Give the run directory once: train(resume=RUN_DIR) (without run_dir)."
+            )
         if seeds is not None:
-            raise ConfigError("seeds cannot be combined with resume: a multi-seed directory resumes all its seeds.")
-        return _t.resume(Path(resume), overrides=given, progress=progress, quiet=quiet)
-    if seeds is not None and "seed" in given:
-        raise ConfigError("Give either seed (one run) or seeds (several at once), not both.")
-    try:
-        cfg = make_config(preset, **given)
-    except TypeError as e:  # pragma: no cover - check_options already refused unknown names
-        raise ConfigError(str(e)) from None
-    return _t.train(
+            raise ConfigError(
+                "--seeds cannot be combined with --resume: a multi-seed directory resumes all its seeds "
+                "(`maxentdp train --resume RUN_DIR`)."
+                if cli
+                else "seeds cannot be combined with resume: a multi-seed directory resumes all its seeds."
+            )
+        if config is not None or preset is not None:
+            what, drop = ("--config", "--resume, and pass --run-dir") if cli else ("config", "resume, and pass run_dir")
+            raise ConfigError(
+                f"{what} starts a new run; a resumed run keeps the configuration saved in its run directory. "
+                f"Drop {what} (or drop {drop} for the new run)."
+            )
+        rundir.precheck_resume(resume, given)
+        return _trainer().resume(Path(resume), overrides=given, progress=progress, quiet=quiet)
+    cfg = _configure(given, preset, config, seeds, cli)
+    rundir.precheck_new(cfg, run_dir, overwrite, seeds)
+    return _trainer().train(
         cfg,
         run_dir=None if run_dir is None else Path(run_dir),
         overwrite=overwrite,

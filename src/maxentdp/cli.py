@@ -13,7 +13,7 @@ import typing
 from pathlib import Path
 
 from ._version import __version__
-from .config import GROUPS, PRESETS, Config, make_config, options
+from .config import GROUPS, PRESETS, Config, options
 from .errors import UserError
 
 _SKIP = {"preset"}  # handled separately
@@ -133,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
         "per seed, into RUN_DIR/seed<k> (each an ordinary run directory); resume them together "
         "with --resume RUN_DIR",
     )
-    # --- train --config FILE (how a sweep hands a trial its configuration; see _config_file) ---
+    # --- train --config FILE (how a sweep hands a trial its configuration; read by api.train) ---
     tr.add_argument(
         "--config",
         metavar="FILE",
@@ -337,34 +337,22 @@ def _dispatch(args) -> int:
         if hasattr(args, f.name) and f.name not in _SKIP
     }
     if args.command == "train":
-        from . import rundir
-
-        preset, given = _config_file(args, given)
-        # Everything that can be refused is checked before the trainer (and JAX) is imported: errors in < 1 s.
-        if args.resume is not None:
-            if args.run_dir is not None and args.run_dir != args.resume:
-                raise ConfigError("Give the run directory once: `maxentdp train --resume RUN_DIR` (without --run-dir).")
-            if args.seeds is not None:
-                raise ConfigError(
-                    "--seeds cannot be combined with --resume: a multi-seed directory resumes "
-                    "all its seeds (`maxentdp train --resume RUN_DIR`)."
-                )
-            rundir.precheck_resume(args.resume, given)
-        else:
-            if args.seeds is not None and "seed" in given:
-                raise ConfigError("Give either --seed (one run) or --seeds (several at once), not both.")
-            cfg = make_config(preset, **given)
-            rundir.precheck_new(cfg, args.run_dir, args.overwrite, args.seeds)
+        from .api import train
         from .signals import EXIT_INTERRUPTED, Interrupted
-        from .trainer import resume, train
 
         try:
-            if args.resume is not None:
-                resume(args.resume, overrides=given, progress=not args.no_progress)
-            else:
-                train(
-                    cfg, run_dir=args.run_dir, overwrite=args.overwrite, progress=not args.no_progress, seeds=args.seeds
-                )
+            # The Python API checks everything that can be refused before the trainer (and JAX) is imported.
+            train(
+                preset=getattr(args, "preset", None),
+                config=getattr(args, "config", None),
+                run_dir=args.run_dir,
+                resume=args.resume,
+                overwrite=args.overwrite,
+                seeds=args.seeds,
+                progress=not args.no_progress,
+                _spelling="cli",
+                **given,
+            )
         except Interrupted as e:
             abandoned = (
                 " (the evaluation in progress was abandoned; the resumed run repeats it)" if e.abandoned_eval else ""
@@ -429,30 +417,6 @@ def _dispatch(args) -> int:
             return 0
         return 2
     raise AssertionError(args.command)
-
-
-# --- train --config FILE -----------------------------------------------------------------------
-
-
-def _config_file(args, given: dict) -> tuple[str, dict]:
-    """The preset and options of ``train``: the command line's over those of ``--config FILE`` (if given);
-    the file's seed gives way to ``--seeds``."""
-    preset = getattr(args, "preset", None)
-    if getattr(args, "config", None) is None:
-        return preset or "paper", given
-    from .errors import ConfigError
-    from .experiments import read_config_file
-
-    if args.resume is not None:
-        raise ConfigError(
-            "--config starts a new run; a resumed run keeps the configuration saved in its run "
-            "directory. Drop --config (or --resume, and pass --run-dir for the new run)."
-        )
-    options = read_config_file(args.config)
-    if args.seeds is not None:
-        options.pop("seed", None)
-    file_preset = options.pop("preset", "paper")
-    return preset or file_preset, {**options, **given}
 
 
 # ---------------------------------------------------------------------------------------------------

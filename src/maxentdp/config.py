@@ -13,14 +13,24 @@ the README's options table (``docs_tables``); the few rules between options are 
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Optional, Union
+from dataclasses import dataclass
+from typing import Optional
 
 from . import paper
 from .errors import ConfigError
-from .policies import POLICIES
+from .options import (
+    EXPLORATION_COEF,
+    HIDDEN_SIZES,
+    LEARNING_RATE,
+    POSITIVE,
+    Bounds,
+    Choices,
+    integer,
+    number,
+)
+from .options import option as _option
+from .policies import POLICIES, POLICY_OPTIONS
 
 # Temperatures found by the MaxEntDP authors (Dong et al. 2025; the extension study's "Vanilla" rows;
 # docs/algorithm.md §7), keyed by the environment name without its version suffix; in data/paper.toml.
@@ -112,166 +122,36 @@ PRESETS = {
 # How an option is declared
 # ----------------------------------------------------------------------------------------------
 
-#: The ``--help`` groups, in the order ``maxentdp train --help`` and the README show them.
-RUN, TEMPERATURE, DIFFUSION, CRITICS, RND, UCB, EVALUATION, TRACKING = GROUPS = (
+RUN, TEMPERATURE, ACTOR, CRITICS, RND, UCB, EVALUATION, TRACKING = SHARED_GROUPS = (
     "run and optimisation",
     "temperature",
-    "diffusion policy",
+    "actor (both policies)",
     "critics",
     "RND exploration",
     "UCB exploration",
     "evaluation, logging and checkpoints",
     "videos and Weights & Biases",
 )
+#: The groups of the options each policy declares (``policies.POLICY_OPTIONS``), in ``--algo`` order.
+POLICY_GROUPS = tuple(
+    dict.fromkeys(f.metadata["group"] for cls in POLICY_OPTIONS.values() for f in dataclasses.fields(cls))
+)
+#: The ``--help`` groups, in the order ``maxentdp train --help`` and docs/configuration.md show them.
+GROUPS = (RUN, TEMPERATURE, ACTOR, *POLICY_GROUPS, CRITICS, RND, UCB, EVALUATION, TRACKING)
 
 
-def _num(x) -> str:
-    return f"{x:g}" if isinstance(x, float) else str(x)
-
-
-@dataclass(frozen=True)
-class Bounds:
-    """The values one option accepts. ``kind``: ``"int"`` (an integer, not a bool), ``"number"`` (a finite
-    int or float), ``"ints"`` (a non-empty tuple of positive integers) or ``"name"`` (a non-blank string).
-    Numbers lie between ``lo`` and ``hi`` (``None``: unbounded; ``*_open``: the end excluded); ``even``
-    (the reason, e.g. "cos and sin halves") asks for an even integer. A refusal reads
-    ``"{what} must be ..."`` followed by ``fix``."""
-
-    kind: str
-    lo: Optional[float] = None
-    hi: Optional[float] = None
-    lo_open: bool = False
-    hi_open: bool = False
-    even: Optional[str] = None
-    what: str = "it"
-    fix: str = ""
-
-    def _typed(self, v) -> bool:
-        if self.kind == "int":
-            return isinstance(v, int) and not isinstance(v, bool)
-        if self.kind == "number":
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        if self.kind == "ints":
-            return (
-                isinstance(v, tuple)
-                and len(v) >= 1
-                and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v)
-            )
-        if self.kind == "name":
-            return isinstance(v, str) and bool(v.strip())
-        raise AssertionError(self.kind)
-
-    def _in_range(self, v) -> bool:
-        lo_ok = self.lo is None or (v > self.lo if self.lo_open else v >= self.lo)
-        hi_ok = self.hi is None or (v < self.hi if self.hi_open else v <= self.hi)
-        return lo_ok and hi_ok
-
-    def problem(self, v) -> Optional[tuple[str, str]]:
-        """``(why, fix)`` when ``v`` is not accepted, else None."""
-        if not (self._typed(v) and (self.kind not in ("int", "number") or self._in_range(v))):
-            return self.why(), self.fix
-        if self.even and v % 2:
-            return f"{self.what} must be even ({self.even})", "Pass an even number."
-        return None
-
-    def why(self) -> str:
-        w, lo, hi = self.what, self.lo, self.hi
-        if self.kind == "ints":
-            return f"{w} must be a non-empty list of positive integers"
-        if self.kind == "name":
-            return f"{w} must be a non-empty name"
-        if self.kind == "int":
-            if hi is not None:
-                return f"{w} must be an integer from {lo} to {hi}"
-            return {1: f"{w} must be a positive integer", 0: f"{w} must be a non-negative integer"}.get(
-                lo, f"{w} must be an integer of at least {lo}"
-            )
-        if lo is not None and hi is not None:
-            return f"{w} must lie in {'(' if self.lo_open else '['}{_num(lo)}, {_num(hi)}{')' if self.hi_open else ']'}"
-        if lo == 0 and hi is None:
-            return f"{w} must be a {'positive' if self.lo_open else 'non-negative'} finite number"
-        if lo is None and hi is None:
-            return f"{w} must be a finite number"
-        op, x = (">" if self.lo_open else "≥", lo) if lo is not None else ("<" if self.hi_open else "≤", hi)
-        return f"{w} must be a finite number {op} {_num(x)}"
-
-    def describe(self) -> str:
-        """The accepted values in a few words (the README's options table)."""
-        if self.kind == "ints":
-            return "comma-separated integers ≥ 1"
-        if self.kind == "name":
-            return "non-empty text"
-        noun = ("even " if self.even else "") + ("integer" if self.kind == "int" else "number")
-        if self.lo is not None and self.hi is not None:
-            return (
-                f"{noun} in {'(' if self.lo_open else '['}{_num(self.lo)}, {_num(self.hi)}"
-                f"{')' if self.hi_open else ']'}"
-            )
-        noun = noun if self.kind == "int" else f"finite {noun}"
-        if self.lo is not None:
-            return f"{noun} {'>' if self.lo_open else '≥'} {_num(self.lo)}"
-        if self.hi is not None:
-            return f"{noun} {'<' if self.hi_open else '≤'} {_num(self.hi)}"
-        return noun
-
-
-def integer(
-    lo: int = 1, hi: Optional[int] = None, *, what: str = "it", fix: Optional[str] = None, even: Optional[str] = None
-) -> Bounds:
-    return Bounds(
-        "int", lo, hi, even=even, what=what, fix=f"Pass a whole number of at least {lo}." if fix is None else fix
-    )
-
-
-def number(
-    lo: Optional[float] = None,
-    hi: Optional[float] = None,
-    *,
-    lo_open: bool = False,
-    hi_open: bool = False,
-    what: str = "it",
-    fix: str,
-) -> Bounds:
-    return Bounds("number", lo, hi, lo_open, hi_open, what=what, fix=fix)
-
-
-POSITIVE = integer(1)
-LEARNING_RATE = number(0, lo_open=True, what="a learning rate", fix="The paper uses 3e-4.")
-EXPLORATION_COEF = number(0, what="an exploration coefficient", fix="Pass 0 to turn it off.")
-HIDDEN_SIZES = Bounds("ints", what="hidden sizes", fix="For example 256,256.")
-
-Choices = Union[tuple, Callable[[], tuple], None]
-
-
-def _opt(
-    default,
-    help: str,
-    group: str,
-    bounds: Optional[Bounds] = None,
-    *,
-    choices: Choices = None,
-    structural: bool = False,
-    resume: bool = False,
-):
-    """One option: its default, ``--help`` text and group, accepted values (``bounds`` or ``choices``: a
-    tuple, or a function returning one), whether it is structural and whether ``--resume`` may change it."""
-    if group not in GROUPS:
+def _opt(default, help: str, group: str, bounds: Optional[Bounds] = None, **kw):
+    """:func:`options.option` for a shared option (one of :data:`SHARED_GROUPS`)."""
+    if group not in SHARED_GROUPS:
         raise AssertionError(f"unknown option group {group!r}")
-    return field(
-        default=default,
-        metadata={
-            "help": help,
-            "group": group,
-            "bounds": bounds,
-            "choices": choices,
-            "structural": structural,
-            "resume": resume,
-        },
-    )
+    return _option(default, help, group, bounds, **kw)
 
 
 @dataclass(frozen=True)
-class Config:
+class SharedOptions:
+    """The options every policy reads: the run, optimisation, temperature, the actor's size and optimiser,
+    critics, exploration, evaluation and tracking."""
+
     # --- run --------------------------------------------------------------------------------
     env: str = _opt(
         "HalfCheetah-v5", "Gymnasium environment id (any env with a Box action space).", RUN, structural=True
@@ -317,12 +197,15 @@ class Config:
     )
     critic_lr: float = _opt(3e-4, "Adam learning rate of the critics.", CRITICS, LEARNING_RATE)
     actor_lr: float = _opt(
-        3e-4, "Initial Adam learning rate of the noise network (cosine-decayed).", DIFFUSION, LEARNING_RATE
+        3e-4,
+        "Initial Adam learning rate of the actor (the noise network, or SAC's Gaussian; cosine-decayed).",
+        ACTOR,
+        LEARNING_RATE,
     )
     actor_beta1: float = _opt(
         0.9,
         "Adam's first-moment decay beta1 of the actor (CrossQ uses 0.5).",
-        DIFFUSION,
+        ACTOR,
         number(0, 1, hi_open=True, fix="Adam's default is 0.9."),
     )
     policy_delay: int = _opt(
@@ -332,7 +215,7 @@ class Config:
         POSITIVE,
     )
     actor_lr_decay_steps: int = _opt(
-        2_000_000, "Updates over which the actor learning rate decays to 0 (cosine).", DIFFUSION, POSITIVE
+        2_000_000, "Updates over which the actor learning rate decays to 0 (cosine).", ACTOR, POSITIVE
     )
     # --- temperature ----------------------------------------------------------------------------
     temperature: Optional[float] = _opt(
@@ -359,52 +242,11 @@ class Config:
     )
     alpha_lr: float = _opt(3e-4, "Adam learning rate of log alpha under --auto-alpha.", TEMPERATURE, LEARNING_RATE)
     # --- diffusion policy -----------------------------------------------------------------------
-    diffusion_steps: int = _opt(20, "T: DDPM sampling steps of the policy.", DIFFUSION, POSITIVE, structural=True)
-    qne_candidates: int = _opt(
-        500, "K: candidate actions of Q-weighted noise estimation (docs/algorithm.md §5).", DIFFUSION, POSITIVE
-    )
-    actor_target: str = _opt(
-        "qne",
-        "Noise target of the actor loss: qne (the paper), qsm or idem.",
-        DIFFUSION,
-        choices=("qne", "qsm", "idem"),
-        structural=True,
-    )
-    logprob_samples: int = _opt(
-        50,
-        "N: noise samples per grid step of the log-probability estimate (docs/algorithm.md §6).",
-        DIFFUSION,
-        POSITIVE,
-    )
-    logprob_steps: int = _opt(
-        20, "Grid steps of the log-probability estimate (the paper uses 20; docs/algorithm.md §6).", DIFFUSION, POSITIVE
-    )
-    logprob_rule: str = _opt(
-        "paper",
-        "Quadrature of the log-probability estimate: 'paper' (each interval at one end, Dong et al.'s rule) or "
-        "'midpoint' (midpoints of an even log-SNR grid; far less biased); or 'exact' (with --sampler ddim: "
-        "the change of variables through the deterministic sampler, docs/algorithm.md §6b).",
-        DIFFUSION,
-        choices=("paper", "midpoint", "exact"),
-    )
-    sampler: str = _opt(
-        "ddpm",
-        "Action sampler: 'ddpm' (ancestral with x0 clipping, the paper's) or 'ddim' (deterministic, "
-        "Song, Meng and Ermon 2021; the same noise network and grid).",
-        DIFFUSION,
-        choices=("ddpm", "ddim"),
-    )
     actor_hidden: tuple = _opt(
-        (256, 256), "Hidden sizes of the noise-prediction MLP.", DIFFUSION, HIDDEN_SIZES, structural=True
-    )
-    time_hidden: tuple = _opt(
-        (128, 128), "Hidden sizes of the time-embedding MLP.", DIFFUSION, HIDDEN_SIZES, structural=True
-    )
-    fourier_features: int = _opt(
-        64,
-        "Outputs of the learnable Fourier time features (cos and sin halves).",
-        DIFFUSION,
-        integer(1, even="cos and sin halves"),
+        (256, 256),
+        "Hidden sizes of the actor's MLP (the noise-prediction network, or SAC's Gaussian).",
+        ACTOR,
+        HIDDEN_SIZES,
         structural=True,
     )
     # --- critics --------------------------------------------------------------------------------
@@ -453,14 +295,6 @@ class Config:
         "Adam's first-moment decay beta1 of the critics (CrossQ uses 0.5).",
         CRITICS,
         number(0, 1, hi_open=True, fix="Adam's default is 0.9."),
-    )
-    actor_norm: str = _opt(
-        "none",
-        "Normalisation inside the Gaussian actor of --algo sac: 'none', or 'renorm' (batch renormalisation on its "
-        "input and after every hidden layer, as CrossQ's actor; --renorm-momentum, --renorm-warmup in actor updates).",
-        CRITICS,
-        choices=("none", "renorm"),
-        structural=True,
     )
     # --- RND ------------------------------------------------------------------------------------
     rnd: bool = _opt(
@@ -548,6 +382,14 @@ class Config:
         TRACKING,
         resume=True,
     )
+
+
+# Every option: those every policy reads, then each policy's own (fields in that order). Its bases come from
+# ``policies.POLICY_OPTIONS``, so that a new policy's options need no line here.
+@dataclass(frozen=True)
+class Config(*reversed(tuple(POLICY_OPTIONS.values())), SharedOptions):
+    """One run's configuration: :class:`SharedOptions` and the options each policy declares
+    (``policies.POLICY_OPTIONS``); every field is one ``maxentdp train`` option."""
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -666,6 +508,7 @@ class Option:
     declared_choices: Choices
     structural: bool
     resume_safe: bool
+    policy: Optional[str] = None  # the --algo whose policy alone reads it (None: every policy)
 
     @property
     def flag(self) -> str:
@@ -688,6 +531,9 @@ class Option:
         return "; ".join(parts)
 
 
+_OWNER = {f.name: algo for algo, cls in POLICY_OPTIONS.items() for f in dataclasses.fields(cls)}
+
+
 def options() -> tuple[Option, ...]:
     """Every option of :class:`Config`, in field order."""
     return tuple(
@@ -700,9 +546,28 @@ def options() -> tuple[Option, ...]:
             f.metadata["choices"],
             f.metadata["structural"],
             f.metadata["resume"],
+            _OWNER.get(f.name),
         )
         for f in dataclasses.fields(Config)
     )
+
+
+def check_policy_options(given: dict, algo: str, preset: str = "paper") -> None:
+    """Refuse an option that only another policy reads (``--algo sac --qne-candidates 64``): it would change
+    nothing. ``given`` holds the options a user set explicitly; one equal to the preset's value is let through
+    (it changes nothing either, and a run's own config.json holds every option)."""
+    base = {f.name: f.default for f in dataclasses.fields(Config)} | PRESETS.get(preset, {})
+    for name, v in given.items():
+        owner = _OWNER.get(name)
+        if owner is None or owner == algo or v == base.get(name):
+            continue
+        flag = "--" + name.replace("_", "-")
+        err = ConfigError(
+            f"Invalid {flag}={v!r}: it is an option of --algo {owner} only, and --algo is {algo}, whose policy "
+            f"does not read it. Drop {flag}, or train with --algo {owner}."
+        )
+        err.field = name
+        raise err
 
 
 def make_config(preset: str = "paper", **overrides) -> Config:

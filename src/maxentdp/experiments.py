@@ -18,8 +18,9 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from . import rundir
-from .config import Config, make_config, validate
+from .config import Config, check_policy_options, make_config, validate
 from .errors import ConfigError
+from .options import WrongType, coerce, expected
 
 SHIPPED = Path(__file__).resolve().parent / "experiments"
 _TOP = {"description", "preset", "steps", "seeds", "options", "variants", "grid"}
@@ -84,10 +85,13 @@ def _fail(path: Path, what: str) -> None:
 
 
 def _check_options(path: Path, where: str, opts) -> dict:
+    """A table of options: known names, each value through ``options.coerce`` (the one coercion path)."""
     if not isinstance(opts, dict):
         _fail(path, f"{where} must be a table of options.")
     fields = {f.name for f in dataclasses.fields(Config)} - _NOT_OPTIONS
-    for k in opts:
+    hints = typing.get_type_hints(Config)
+    out = {}
+    for k, v in opts.items():
         if k not in fields:
             close = difflib.get_close_matches(k, list(fields), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
@@ -97,7 +101,11 @@ def _check_options(path: Path, where: str, opts) -> dict:
                 else "is not a `maxentdp train` option" + hint
             )
             _fail(path, f"{where}: {k!r} {what}; options are written with underscores, e.g. auto_alpha = true.")
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
+        try:
+            out[k] = coerce(hints[k], v)
+        except WrongType as e:
+            _fail(path, f"{where}: {k} = {json.dumps(v, default=str)}, but it must be {expected(e.kind, 'file')}.")
+    return out
 
 
 ORDERS = ("grid", "seed")
@@ -184,6 +192,8 @@ def load(
                 kw["steps"] = steps
             try:
                 cfg = make_config(preset, **kw)
+                # a variant's own table names its policy's options; the shared [options] may hold any policy's
+                check_policy_options(variants[v], cfg.algo, preset)
                 validate(cfg)
             except TypeError as e:
                 raise ConfigError(f"{path}: variant {v!r}: {e}.") from None
@@ -234,27 +244,13 @@ def _bad_file(path, what: str) -> ConfigError:
 
 
 def _file_value(path, name: str, tp, v):
-    """``v`` as the type argparse gives option ``name`` (float fields accept integers), or a ConfigError."""
-    if typing.get_origin(tp) is typing.Union:
-        if v is None:
-            return None
-        tp = next(a for a in typing.get_args(tp) if a is not type(None))
-    kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, "a list of integers")
-    if tp is bool:
-        ok = isinstance(v, bool)
-    elif tp is int:
-        ok = isinstance(v, int) and not isinstance(v, bool)
-    elif tp is float:
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool)
-        v = float(v) if ok else v
-    elif tp is str:
-        ok = isinstance(v, str)
-    else:  # tuple fields: layer widths
-        ok = isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
-        v = tuple(v) if ok else v
-    if not ok:
-        raise _bad_file(path, f"{name!r} is {json.dumps(v)}, but it must be {kind}.")
-    return v
+    """``v`` as the type of option ``name`` (``options.coerce``: float fields accept integers), or a ConfigError."""
+    try:
+        return coerce(tp, v)
+    except WrongType as e:
+        raise _bad_file(
+            path, f"{name!r} is {json.dumps(v, default=str)}, but it must be {expected(e.kind, 'file')}."
+        ) from None
 
 
 def read_config_file(path) -> dict:

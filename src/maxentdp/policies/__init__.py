@@ -2,8 +2,11 @@
 
 ``POLICIES`` maps each ``--algo`` value to the class of its policy, named as ``"module:Class"`` in
 this package: the configuration takes its choices from it without importing JAX or any policy, and
-the learner imports the one it trains (``learner.policy_class``). A new policy is one new module here
-plus its line in ``POLICIES``.
+the learner imports the one it trains (``learner.policy_class``). ``POLICY_OPTIONS`` maps it to the
+dataclass of the options that policy alone reads, declared beside it in a module that imports no JAX
+(``diffusion_options``, ``gaussian_options``): :class:`maxentdp.config.Config` inherits their fields, and the
+command line, the Python API, experiment files and docs/configuration.md are generated from them. A new
+policy is its module, its options module and its line in each of the two tables.
 
 Every policy is built as ``Policy(cfg, obs_dim, act_dim, layout)`` (``cfg`` resolved, ``layout``
 ``"blocked"`` or ``"flat"``, see :class:`maxentdp.learner.Learner`) and is stateless: its parameters
@@ -34,14 +37,26 @@ batch of B states of size S and actions of size d in [-1, 1]:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any, Protocol
+
+from .diffusion_options import DiffusionOptions
+from .gaussian_options import GaussianOptions
 
 #: ``--algo`` value -> ``"module:Class"`` of its policy in this package.
 POLICIES = {
     "maxentdp": "diffusion_policy:DiffusionPolicy",  # Dong et al. 2025: diffusion policy, QNE, Eq. 7 log pi
     "sac": "gaussian:GaussianPolicy",  # Haarnoja et al. 2018: tanh-Gaussian policy
 }
+
+#: ``--algo`` value -> the dataclass of the options its policy alone reads.
+POLICY_OPTIONS = {"maxentdp": DiffusionOptions, "sac": GaussianOptions}
+
+
+def own_options(options_class, cfg):
+    """The policy's own options (an instance of ``options_class``) read from a configuration."""
+    return options_class(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(options_class)})
 
 
 class Policy(Protocol):

@@ -13,7 +13,9 @@ import jax.numpy as jnp
 
 from .. import diffusion as dfn
 from .. import networks as nets
+from . import own_options
 from .common import best_of
+from .diffusion_options import DiffusionOptions
 
 
 class DiffusionPolicy:
@@ -22,25 +24,27 @@ class DiffusionPolicy:
     def __init__(self, cfg, obs_dim: int, act_dim: int, layout: str):
         """``layout == "blocked"`` evaluates the log-probability one grid step at a time and QNE in
         blocks of ~8k candidate rows, with the critics one after the other; ``"flat"`` in one batch each."""
-        self.cfg = cfg
+        self.cfg, self.opts = cfg, own_options(DiffusionOptions, cfg)  # the shared options, and this policy's own
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.chunk_logprob = self.chunk_qne = self.loop_critics = layout == "blocked"
 
     def init(self, key):
-        c = self.cfg
-        return nets.noise_init(key, self.obs_dim, self.act_dim, c.actor_hidden, c.time_hidden, c.fourier_features)
+        o = self.opts
+        return nets.noise_init(
+            key, self.obs_dim, self.act_dim, self.cfg.actor_hidden, o.time_hidden, o.fourier_features
+        )
 
     def _eps_fn(self, params, obs):
         """The noise network at the sampler's grid step i: (x, i) -> eps, the state and time parts computed once."""
-        T, d = self.cfg.diffusion_steps, self.act_dim
+        T, d = self.opts.diffusion_steps, self.act_dim
         h_obs = nets.noise_obs_features(params, obs, d)  # (B, H)
         h_t = nets.noise_time_features(params, dfn.sampler_logsnr(T), d)  # (T, H)
         return lambda x, i: nets.noise_head(params, h_obs + h_t[i], x)
 
     def sample(self, params, obs, key):
         """a ~ pi(.|s) by DDPM with x0 clipping, or deterministic DDIM (``--sampler ddim``). obs (B, S) -> (B, d)."""
-        T, shape = self.cfg.diffusion_steps, (*obs.shape[:-1], self.act_dim)
-        if self.cfg.sampler == "ddim":
+        T, shape = self.opts.diffusion_steps, (*obs.shape[:-1], self.act_dim)
+        if self.opts.sampler == "ddim":
             return dfn.ddim_sample(self._eps_fn(params, obs), key, shape, T, with_logp=False)[0]
         return dfn.ddpm_sample(self._eps_fn(params, obs), key, shape, T)
 
@@ -51,21 +55,21 @@ class DiffusionPolicy:
         The observation part of the first layer is computed once and the time part once per grid step;
         the blocked layout runs the grid steps one at a time (the (B*N, H) activations stay in cache).
         """
-        c, d = self.cfg, self.act_dim
+        o, d = self.opts, self.act_dim
         h_obs = nets.noise_obs_features(params, obs, d)[..., None, :]  # (B, 1, H)
 
         def eps_fn(a_t, logsnr):  # (B, N, d), ()
             return nets.noise_head(params, h_obs + nets.noise_time_features(params, logsnr, d), a_t)
 
-        rule = "midpoint" if c.logprob_rule == "exact" else c.logprob_rule
-        return dfn.log_prob(eps_fn, key, a, c.logprob_samples, c.logprob_steps, rule, map_steps=self.chunk_logprob)
+        rule = "midpoint" if o.logprob_rule == "exact" else o.logprob_rule
+        return dfn.log_prob(eps_fn, key, a, o.logprob_samples, o.logprob_steps, rule, map_steps=self.chunk_logprob)
 
     def sample_logp(self, params, obs, key, logp_key):
         """a ~ pi(.|s) by the sampler and log pi(a|s): by Eq. 7 with ``logp_key``, or with ``--logprob-rule exact``
         the DDIM sampler's exact density of its own sample (``diffusion.ddim_sample``)."""
-        if self.cfg.logprob_rule == "exact":
+        if self.opts.logprob_rule == "exact":
             shape = (*obs.shape[:-1], self.act_dim)
-            a, logp, _ = dfn.ddim_sample(self._eps_fn(params, obs), key, shape, self.cfg.diffusion_steps)
+            a, logp, _ = dfn.ddim_sample(self._eps_fn(params, obs), key, shape, self.opts.diffusion_steps)
             return a, logp
         a = self.sample(params, obs, key)
         return a, self.log_prob(params, obs, a, logp_key)
@@ -97,15 +101,15 @@ class DiffusionPolicy:
 
     def actor_target(self, target_params, obs, a_t, ab, alpha, k_cand, k_sub):
         """eps* of the actor loss: QNE (default), QSM or iDEM (docs/algorithm.md)."""
-        c = self.cfg
-        if c.actor_target == "qsm":
+        o = self.opts
+        if o.actor_target == "qsm":
 
             def q_at(a):
                 return self.q_reduce(nets.critic_apply(target_params, obs, a), k_sub).sum()
 
             g = jax.grad(q_at)(a_t)
             return jax.lax.stop_gradient(dfn.qsm_target(g, ab, alpha)), {"w_max": jnp.asarray(0.0)}
-        eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, c.qne_candidates)  # (B, K, d)
+        eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates)  # (B, K, d)
         h = nets.critic_obs_features(target_params, obs)[:, :, None, :]  # (E, B, 1, H)
 
         def q_cand(h, a):
@@ -120,7 +124,7 @@ class DiffusionPolicy:
         else:
             qk = q_cand(h, a0)
         eps_star, w = dfn.qne_target(qk, eps_k, alpha)
-        if c.actor_target == "idem":
+        if o.actor_target == "idem":
             gk = jax.grad(lambda a: q_cand(h, a).sum())(a0)
             eps_star = dfn.idem_target(gk, w, ab, alpha)
         return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}

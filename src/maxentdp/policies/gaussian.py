@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 
 from .. import networks as nets
+from . import own_options
+from .gaussian_options import GaussianOptions
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -22,12 +24,12 @@ class GaussianPolicy:
     """a = tanh(mu(s) + std(s) z), z ~ N(0, I), from one MLP with outputs (mu, log std)."""
 
     def __init__(self, cfg, obs_dim: int, act_dim: int, layout: str):
-        self.cfg = cfg
+        self.cfg, self.opts = cfg, own_options(GaussianOptions, cfg)  # the shared options, and this policy's own
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
 
     def init(self, key):
         sizes = (self.obs_dim, *self.cfg.actor_hidden, 2 * self.act_dim)
-        return nets.norm_mlp_init(key, sizes) if self.cfg.actor_norm == "renorm" else nets.mlp_init(key, sizes)
+        return nets.norm_mlp_init(key, sizes) if self.opts.actor_norm == "renorm" else nets.mlp_init(key, sizes)
 
     def _net(self, params, obs, train: bool = False):
         """The MLP's output (mu and the raw log std) and, for a :class:`networks.NormMLP` in training mode, the new

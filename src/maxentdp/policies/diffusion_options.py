@@ -1,0 +1,66 @@
+"""The options of the diffusion policy (``--algo maxentdp``; Dong et al. 2025), declared beside it.
+
+:class:`maxentdp.config.Config` inherits them (every field here is one ``--option`` of ``maxentdp train``, one
+keyword of ``maxentdp.train`` and one key of experiment and configuration files, generated from this
+declaration); :class:`~maxentdp.policies.diffusion_policy.DiffusionPolicy` reads them as ``DiffusionOptions``.
+The equations each one sets are in docs/algorithm.md §3, §5 and §6.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..options import HIDDEN_SIZES, POSITIVE, integer, option
+
+GROUP = "diffusion policy (--algo maxentdp)"
+
+
+@dataclass(frozen=True)
+class DiffusionOptions:
+    """The sampler, the actor target (QNE), the log-probability estimate and the noise network's time features."""
+
+    diffusion_steps: int = option(20, "T: DDPM sampling steps of the policy.", GROUP, POSITIVE, structural=True)
+    qne_candidates: int = option(
+        500, "K: candidate actions of Q-weighted noise estimation (docs/algorithm.md §5).", GROUP, POSITIVE
+    )
+    actor_target: str = option(
+        "qne",
+        "Noise target of the actor loss: qne (the paper), qsm or idem.",
+        GROUP,
+        choices=("qne", "qsm", "idem"),
+        structural=True,
+    )
+    logprob_samples: int = option(
+        50,
+        "N: noise samples per grid step of the log-probability estimate (docs/algorithm.md §6).",
+        GROUP,
+        POSITIVE,
+    )
+    logprob_steps: int = option(
+        20, "Grid steps of the log-probability estimate (the paper uses 20; docs/algorithm.md §6).", GROUP, POSITIVE
+    )
+    logprob_rule: str = option(
+        "paper",
+        "Quadrature of the log-probability estimate: 'paper' (each interval at one end, Dong et al.'s rule) or "
+        "'midpoint' (midpoints of an even log-SNR grid; far less biased); or 'exact' (with --sampler ddim: "
+        "the change of variables through the deterministic sampler, docs/algorithm.md §6b).",
+        GROUP,
+        choices=("paper", "midpoint", "exact"),
+    )
+    sampler: str = option(
+        "ddpm",
+        "Action sampler: 'ddpm' (ancestral with x0 clipping, the paper's) or 'ddim' (deterministic, "
+        "Song, Meng and Ermon 2021; the same noise network and grid).",
+        GROUP,
+        choices=("ddpm", "ddim"),
+    )
+    time_hidden: tuple = option(
+        (128, 128), "Hidden sizes of the time-embedding MLP.", GROUP, HIDDEN_SIZES, structural=True
+    )
+    fourier_features: int = option(
+        64,
+        "Outputs of the learnable Fourier time features (cos and sin halves).",
+        GROUP,
+        integer(1, even="cos and sin halves"),
+        structural=True,
+    )
