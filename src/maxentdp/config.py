@@ -30,7 +30,7 @@ from .options import (
     number,
 )
 from .options import option as _option
-from .policies import POLICIES, POLICY_OPTIONS
+from .policies import POLICIES, POLICY_OPTIONS, DiffusionOptions, GaussianOptions
 
 # Temperatures found by the MaxEntDP authors (Dong et al. 2025; the extension study's "Vanilla" rows;
 # docs/algorithm.md §7), keyed by the environment name without its version suffix; in data/paper.toml.
@@ -384,10 +384,11 @@ class SharedOptions:
     )
 
 
-# Every option: those every policy reads, then each policy's own (fields in that order). Its bases come from
-# ``policies.POLICY_OPTIONS``, so that a new policy's options need no line here.
+# Every option: those every policy reads, then each policy's own (fields in that order: a dataclass collects its
+# bases' fields from the last base to the first). The bases are written out, so that editors and type checkers
+# see every field; a policy registered in ``policies.POLICY_OPTIONS`` but missing here fails at import.
 @dataclass(frozen=True)
-class Config(*reversed(tuple(POLICY_OPTIONS.values())), SharedOptions):
+class Config(GaussianOptions, DiffusionOptions, SharedOptions):
     """One run's configuration: :class:`SharedOptions` and the options each policy declares
     (``policies.POLICY_OPTIONS``); every field is one ``maxentdp train`` option."""
 
@@ -428,6 +429,10 @@ class Config(*reversed(tuple(POLICY_OPTIONS.values())), SharedOptions):
             )
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
         return cls(**kw)
+
+
+if not set(POLICY_OPTIONS.values()) <= set(Config.__mro__):  # pragma: no cover - a registry edit
+    raise AssertionError("Config must inherit every class of policies.POLICY_OPTIONS")
 
 
 @dataclass(frozen=True)

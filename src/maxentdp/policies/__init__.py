@@ -6,7 +6,8 @@ the learner imports the one it trains (``learner.policy_class``). ``POLICY_OPTIO
 dataclass of the options that policy alone reads, declared beside it in a module that imports no JAX
 (``diffusion_options``, ``gaussian_options``): :class:`maxentdp.config.Config` inherits their fields, and the
 command line, the Python API, experiment files and docs/configuration.md are generated from them. A new
-policy is its module, its options module and its line in each of the two tables.
+policy is its module, its options module, its line in each of the two tables and its options class
+among ``Config``'s bases.
 
 Every policy is built as ``Policy(cfg, obs_dim, act_dim, layout)`` (``cfg`` resolved, ``layout``
 ``"blocked"`` or ``"flat"``, see :class:`maxentdp.learner.Learner`) and is stateless: its parameters
