@@ -1,12 +1,15 @@
 """How narrow QNE with K candidates can make a trained diffusion policy, against fixed critics.
 
-    python benchmarks/qne_floor.py --run-dir RUN [--alpha A] [--K 32,128] [--updates 1000] [--json]
+    python benchmarks/qne_floor.py --run-dir RUN [--alpha A] [--K 32,128] [--targets qne,qne-mix]
+                                   [--updates 1000] [--json]
 
 A cause measurement that costs minutes where a training run with another K costs hours. From the newest
 checkpoint of ``RUN`` (a `maxentdp` run), the actor alone goes on training for ``--updates`` steps of the run's own
 actor update (docs/algorithm.md §5: QNE with the checkpoint's *target* critics, held fixed; replay (s, a) pairs drawn
 uniformly from the checkpoint's replay buffer, batch = the run's; Adam continued from the checkpoint's moments and
-learning-rate schedule) once for each K of ``--K``, at the temperature ``--alpha`` (default: the checkpoint's α).
+learning-rate schedule) once for each K of ``--K`` and each actor target of ``--targets`` (default: the run's own;
+``qne-mix`` is QNE with a mixture proposal, docs/algorithm.md §5b), at the temperature ``--alpha`` (default: the
+checkpoint's α).
 Every ``--every`` updates it measures the entropy of the policy's sampled actions at ``--states`` fixed states
 (``--samples`` actions each, the run's sampler) by the marginal histogram sum of
 ``fidelity.sample_entropy`` — an upper bound of the entropy that does not use log π (benchmarks/fidelity.py,
@@ -57,7 +60,7 @@ def make_step(pol, tx, st, O, A, alpha: float, batch: int):
     def step(actor, opt, key):
         kb, kn, kc, ks = jax.random.split(key, 4)
         b = jax.random.randint(kb, (batch,), 0, n)
-        loss_fn, m = pol.actor_loss(st.critic, st.critic_target, O[b], A[b], alpha, (kn, kc, ks))
+        loss_fn, m = pol.actor_loss(st.critic, st.critic_target, O[b], A[b], alpha, (kn, kc, ks), actor=actor)
         _, g = jax.value_and_grad(loss_fn)(actor)
         upd, opt = tx.update(g, opt, actor)
         return optax.apply_updates(actor, upd), opt, m["train/qne_weight_max"]
@@ -70,6 +73,7 @@ def main() -> None:
     p.add_argument("--run-dir", required=True, type=Path, help="a trained maxentdp run (its newest checkpoint)")
     p.add_argument("--alpha", type=float, default=None, help="temperature of QNE's weights (default: the checkpoint's)")
     p.add_argument("--K", default="32,128", help="comma-separated candidate counts")
+    p.add_argument("--targets", default=None, help="comma-separated actor targets (default: the run's own)")
     p.add_argument("--updates", type=int, default=1000)
     p.add_argument("--every", type=int, default=500, help="measure every this many updates")
     p.add_argument("--states", type=int, default=12)
@@ -98,8 +102,9 @@ def main() -> None:
         flush=True,
     )
     rows = []
-    for K in ks:
-        agent = Learner(dataclasses.replace(cfg, qne_candidates=K), obs_dim, act_dim)
+    targets = a.targets.split(",") if a.targets else [cfg.actor_target]
+    for target, K in [(t, k) for t in targets for k in ks]:
+        agent = Learner(dataclasses.replace(cfg, qne_candidates=K, actor_target=target), obs_dim, act_dim)
         step = make_step(agent.policy, agent.actor_tx, st, O, A, alpha, cfg.batch_size)
 
         actor, opt = st.actor, st.actor_opt
@@ -114,11 +119,11 @@ def main() -> None:
                 w_max = float(np.mean(np.asarray(w[-min(len(w), 200) :])))
                 curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max})
                 print(
-                    f"  K={K:5d} after {u:6d} updates: sampled entropy {h:7.3f} +- {se:.3f} | largest QNE weight "
-                    f"{w_max:.3f} | {time.perf_counter() - t0:.0f} s",
+                    f"  {target} K={K:5d} after {u:6d} updates: sampled entropy {h:7.3f} +- {se:.3f} | "
+                    f"largest QNE weight {w_max:.3f} | {time.perf_counter() - t0:.0f} s",
                     flush=True,
                 )
-        rows.append({"K": K, "curve": curve})
+        rows.append({"target": target, "K": K, "curve": curve})
     if a.json:
         out = {
             "run_dir": str(a.run_dir),

@@ -23,12 +23,13 @@ def test_qne_floor_runs_on_a_checkpoint(tmp_path):
     run = tmp_path / "run"
     shutil.copytree(ROOT / "tests" / "fixtures" / "run_v1", run)
     cmd = [sys.executable, SCRIPT, "--run-dir", str(run), "--K", "4,8", "--updates", "4", "--every", "2"]
+    cmd += ["--targets", "qne,qne-mix"]
     cmd += ["--states", "2", "--samples", "64", "--recent", "60", "--alpha", "0.1", "--json"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["env"] == "InvertedPendulum-v5" and out["step"] == 60 and out["alpha"] == 0.1
-    assert [r["K"] for r in out["rows"]] == [4, 8]
+    assert [(r["target"], r["K"]) for r in out["rows"]] == [("qne", 4), ("qne", 8), ("qne-mix", 4), ("qne-mix", 8)]
     for r in out["rows"]:
         assert [c["updates"] for c in r["curve"]] == [2, 4]
         for c in r["curve"]:

@@ -215,6 +215,90 @@ def qne_target(q_values, eps_k, alpha):
     return -jnp.sum(w[..., None] * eps_k, axis=-2), w
 
 
+# ------------------------------------------------------------------------------------------------
+# QNE with a mixture proposal (--actor-target qne-mix; docs/algorithm.md §5b)
+# ------------------------------------------------------------------------------------------------
+
+
+def tweedie_moments(eps_fn, a_t, ab):
+    """The posterior mean and per-dimension variance of a_0 given a_t under the model whose noise prediction is
+    ``eps_fn`` (Tweedie's formula, Efron 2011, to second order as in Meng et al. 2021):
+
+        E[a_0 | a_t] = (a_t - sqrt(1-ab) eps(a_t)) / sqrt(ab),
+        Var[a_0 | a_t]_ii = (1-ab)/ab * (1 - sqrt(1-ab) d eps_i / d a_t,i).
+
+    The Jacobian's diagonal comes from d forward-mode derivatives of ``eps_fn``. a_t (..., d), ab (..., 1) ->
+    mean (..., d), var (..., d) (the variance as computed: it may be negative or exceed (1-ab)/ab where the
+    model is not the denoiser of any distribution)."""
+    d = a_t.shape[-1]
+    eye = jnp.eye(d, dtype=a_t.dtype).reshape(d, *([1] * (a_t.ndim - 1)), d)
+    basis = jnp.broadcast_to(eye, (d, *a_t.shape))  # basis[j]: e_j at every state
+    eps, cols = jax.vmap(lambda v: jax.jvp(eps_fn, (a_t,), (v,)), out_axes=(None, 0))(basis)  # cols[j] = J e_j
+    jac_diag = jnp.diagonal(cols, axis1=0, axis2=-1)  # (..., d): d eps_i / d a_t,i
+    mean = (a_t - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)
+    var = (1 - ab) / ab * (1 - jnp.sqrt(1 - ab) * jac_diag)
+    return mean, var
+
+
+def _log_mass(lo, hi):
+    """log(Phi(hi) - Phi(lo)) for lo < hi, accurate in either tail (the interval reflected into the lower one)."""
+    flip = lo > 0
+    a, b = jnp.where(flip, -hi, lo), jnp.where(flip, -lo, hi)
+    la, lb = jax.scipy.special.log_ndtr(a), jax.scipy.special.log_ndtr(b)
+    return lb + jnp.log1p(-jnp.exp(jnp.minimum(la - lb, 0.0)))
+
+
+def mixture_candidates(key, a_t, ab, mean, std, K: int):
+    """QNE's candidates from a two-part proposal (defensive importance sampling, Hesterberg 1995): K - K//2 of
+    QNE's own (:func:`qne_candidates`: N(a_t / sqrt(ab), (1-ab)/ab I) truncated to the box) and K//2 from
+    N(mean, diag(std^2)) truncated to the box (``mean`` is clipped into it first).
+
+    Returns eps^k (..., K, d) (QNE's convention, a_0^k = (a_t + sqrt(1-ab) eps^k) / sqrt(ab)), a_0^k (..., K, d)
+    and log N(a_t; sqrt(ab) a_0^k, (1-ab) I) - log q(a_0^k) (..., K) up to a per-state constant, with q the
+    mixture density of the whole pool (the balance heuristic, Veach and Guibas 1995): the term that turns QNE's
+    weights softmax(Q/alpha) into the importance weights of this proposal (:func:`mixture_qne_target`)."""
+    k1, k2 = jax.random.split(key)
+    K2 = K // 2
+    K1 = K - K2
+    eps1, a1 = qne_candidates(k1, a_t, ab, K1)
+    sab, s1ab = jnp.sqrt(ab)[..., None, :], jnp.sqrt(1 - ab)[..., None, :]
+    m = jnp.clip(mean, -1.0, 1.0)[..., None, :]
+    sd = std[..., None, :]
+    lo2, hi2 = (-1.0 - m) / sd, (1.0 - m) / sd
+    z2 = rng.truncated_normal(k2, lo2, hi2, (*a_t.shape[:-1], K2, a_t.shape[-1]))
+    a2 = jnp.clip(m + sd * jnp.where(jnp.isfinite(z2), z2, 0.0), -1.0, 1.0)
+    a0 = jnp.concatenate([a1, a2], axis=-2)
+    x = a_t[..., None, :]
+    eps_k = (sab * a0 - x) / s1ab  # = eps1 for QNE's own candidates
+    eps_k = jnp.concatenate([eps1, eps_k[..., K1:, :]], axis=-2)
+    sigma_t = s1ab / sab
+    lo1, hi1 = (-sab - x) / s1ab, (sab - x) / s1ab  # QNE's truncation bounds, in units of its noise
+    # log densities in a_0, each truncated to the box (the common -d/2 log 2 pi dropped from both)
+    log_phi1 = jnp.sum(-0.5 * eps_k**2 - jnp.log(sigma_t), axis=-1)
+    log_q1 = log_phi1 - jnp.sum(_log_mass(lo1, hi1), axis=-1)
+    z = (a0 - m) / sd
+    log_q2 = jnp.sum(-0.5 * z**2 - jnp.log(sd), axis=-1) - jnp.sum(_log_mass(lo2, hi2), axis=-1)
+    log_q = jnp.logaddexp(math.log(K1 / K) + log_q1, math.log(K2 / K) + log_q2) if K2 else log_q1
+    return eps_k, a0, log_phi1 - log_q
+
+
+def mixture_qne_target(q_values, eps_k, log_correction, alpha):
+    """QNE's eps* with importance weights: eps* = -sum_k w_k eps^k, w = softmax(Q_k / alpha + log_correction)
+    (``log_correction`` from :func:`mixture_candidates`; all zeros gives :func:`qne_target`).
+
+    q_values, log_correction (..., K), eps_k (..., K, d) -> eps* (..., d), weights (..., K)."""
+    w = jax.nn.softmax(q_values / alpha + log_correction, axis=-1)
+    return -jnp.sum(w[..., None] * eps_k, axis=-2), w
+
+
+def mixture_proposal(tweedie_mean, tweedie_var, ab, width: float, min_std: float = 1e-3):
+    """The second half of the mixture proposal: N(E[a_0|a_t], width^2 Var[a_0|a_t]) from :func:`tweedie_moments`,
+    the variance held between min_std^2 (in action units, of a box [-1, 1]) and QNE's own (1-ab)/ab.
+    -> mean, std (..., d)."""
+    var = jnp.clip(tweedie_var, min_std**2, (1 - ab) / ab)
+    return tweedie_mean, width * jnp.sqrt(var)
+
+
 def qsm_target(grad_q_at, ab, alpha):
     """Q-score matching: eps* = -sqrt(1 - ab) grad_a Q(s, a_t) / alpha."""
     return -jnp.sqrt(1 - ab) * grad_q_at / alpha

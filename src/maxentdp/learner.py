@@ -412,7 +412,7 @@ class Learner:
         and of the temperature (descend -alpha (log pi + H_target), reusing log pi(a'|s') of the critic
         target). Returns the new actor, its optimiser state, log alpha, its optimiser state and the metrics."""
         c, pi = self.cfg, self.policy
-        actor_loss, policy_m = pi.actor_loss(critic, weights_critic, obs, act, alpha, keys)
+        actor_loss, policy_m = pi.actor_loss(critic, weights_critic, obs, act, alpha, keys, actor=st.actor)
         if isinstance(st.actor, nets.NormMLP):  # trained parameters and running statistics (--actor-norm renorm)
             (aloss, stats), agrad = jax.value_and_grad(lambda p: actor_loss(st.actor.replace(params=p)), has_aux=True)(
                 st.actor.params

@@ -23,9 +23,10 @@ batch of B states of size S and actions of size d in [-1, 1]:
     a ~ pi(.|s) with the key ``sample`` takes, and log pi(a|s) (B,): exact or estimated with
     ``logp_key``. The learner asks for it on the next states of the critic target (the soft backup
     and the temperature loss) and calls ``sample`` instead where no density is needed.
-``actor_loss(critic, critic_target, obs, act, alpha, keys) -> (loss_fn, metrics)``
+``actor_loss(critic, critic_target, obs, act, alpha, keys, actor) -> (loss_fn, metrics)``
     The actor's objective on a replay batch (obs (B, S), replay actions act (B, d)) at temperature
-    ``alpha``, given the ensemble's online and target parameters before this update:
+    ``alpha``, given the ensemble's online and target parameters and the policy's own (``actor``, which a
+    target may read, never differentiated) before this update:
     ``loss_fn(params) -> scalar`` is what the learner differentiates and descends, ``metrics`` a dict of
     named scalars reported with the update's. ``keys = (k_noise, k_candidates, k_subset)``; a policy
     uses those it needs (the learner draws the same keys for every policy). A policy whose parameters
@@ -71,6 +72,6 @@ class Policy(Protocol):
 
     def sample_logp(self, params, obs, key, logp_key) -> tuple: ...
 
-    def actor_loss(self, critic, critic_target, obs, act, alpha, keys) -> tuple[Callable, dict]: ...
+    def actor_loss(self, critic, critic_target, obs, act, alpha, keys, actor=None) -> tuple[Callable, dict]: ...
 
     def eval_action(self, params, critic_target, obs, key): ...

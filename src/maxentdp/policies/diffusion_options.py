@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..options import HIDDEN_SIZES, POSITIVE, integer, option
+from ..options import HIDDEN_SIZES, POSITIVE, integer, number, option
 
 GROUP = "diffusion policy (--algo maxentdp)"
 
@@ -25,10 +25,18 @@ class DiffusionOptions:
     )
     actor_target: str = option(
         "qne",
-        "Noise target of the actor loss: qne (the paper), qsm or idem.",
+        "Noise target of the actor loss: qne (the paper), qne-mix (QNE with half its candidates drawn from the "
+        "current policy's own posterior and importance-weighted, docs/algorithm.md §5b), qsm or idem.",
         GROUP,
-        choices=("qne", "qsm", "idem"),
+        choices=("qne", "qne-mix", "qsm", "idem"),
         structural=True,
+    )
+    qne_mix_width: float = option(
+        1.5,
+        "With --actor-target qne-mix: the width of its policy half, in units of the current policy's posterior "
+        "standard deviation (Tweedie's second moment; above 1 keeps the importance weights safe).",
+        GROUP,
+        number(0, lo_open=True, what="the proposal width", fix="For example 1.5."),
     )
     logprob_samples: int = option(
         50,

@@ -85,13 +85,19 @@ class DiffusionPolicy:
         target = max(1, 8192 // K)
         return max(d for d in range(1, min(B, target) + 1) if B % d == 0)
 
-    def actor_loss(self, critic, critic_target, obs, act, alpha, keys):
+    def actor_loss(self, critic, critic_target, obs, act, alpha, keys, actor=None):
         """Q-weighted noise estimation with the target critics: ||eps(a_t, t|s) - eps*||^2 on noised
-        replay actions a_t, with eps* from :meth:`actor_target`; reports the largest QNE weight."""
+        replay actions a_t, with eps* from :meth:`actor_target`; reports the largest QNE weight. ``actor``, the
+        noise network before this update, is read by ``--actor-target qne-mix`` alone (its proposal)."""
         k_noise, k_cand, k_sub = keys
         a_t, ab, _ = dfn.noise_actions(k_noise, act)
-        eps_star, am = self.actor_target(critic_target, obs, a_t, ab, alpha, k_cand, k_sub)
         logsnr = dfn.logsnr_from_alpha_bar(ab[..., 0])
+        proposal = None
+        if self.opts.actor_target == "qne-mix":
+            current = jax.lax.stop_gradient(actor)
+            moments = dfn.tweedie_moments(lambda x: nets.noise_apply_factored(current, obs, x, logsnr), a_t, ab)
+            proposal = dfn.mixture_proposal(*moments, ab, self.opts.qne_mix_width)
+        eps_star, am = self.actor_target(critic_target, obs, a_t, ab, alpha, k_cand, k_sub, proposal)
 
         def loss_fn(params):
             pred = nets.noise_apply_factored(params, obs, a_t, logsnr)
@@ -99,8 +105,9 @@ class DiffusionPolicy:
 
         return loss_fn, {"train/qne_weight_max": am["w_max"]}
 
-    def actor_target(self, target_params, obs, a_t, ab, alpha, k_cand, k_sub):
-        """eps* of the actor loss: QNE (default), QSM or iDEM (docs/algorithm.md)."""
+    def actor_target(self, target_params, obs, a_t, ab, alpha, k_cand, k_sub, proposal=None):
+        """eps* of the actor loss: QNE (default), QNE with a mixture proposal (``proposal`` = (mean, std) of its
+        second half), QSM or iDEM (docs/algorithm.md §5, §5b)."""
         o = self.opts
         if o.actor_target == "qsm":
 
@@ -109,7 +116,10 @@ class DiffusionPolicy:
 
             g = jax.grad(q_at)(a_t)
             return jax.lax.stop_gradient(dfn.qsm_target(g, ab, alpha)), {"w_max": jnp.asarray(0.0)}
-        eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates)  # (B, K, d)
+        if proposal is None:
+            eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates)  # (B, K, d)
+        else:
+            eps_k, a0, log_corr = dfn.mixture_candidates(k_cand, a_t, ab, *proposal, o.qne_candidates)
         h = nets.critic_obs_features(target_params, obs)[:, :, None, :]  # (E, B, 1, H)
 
         def q_cand(h, a):
@@ -123,7 +133,10 @@ class DiffusionPolicy:
             qk = jax.lax.map(lambda x: q_cand(*x), (hs, a0.reshape(B // bc, bc, K, -1))).reshape(B, K)
         else:
             qk = q_cand(h, a0)
-        eps_star, w = dfn.qne_target(qk, eps_k, alpha)
+        if proposal is None:
+            eps_star, w = dfn.qne_target(qk, eps_k, alpha)
+        else:
+            eps_star, w = dfn.mixture_qne_target(qk, eps_k, log_corr, alpha)
         if o.actor_target == "idem":
             gk = jax.grad(lambda a: q_cand(h, a).sum())(a0)
             eps_star = dfn.idem_target(gk, w, ab, alpha)

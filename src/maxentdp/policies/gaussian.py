@@ -85,7 +85,7 @@ class GaussianPolicy:
         logp = jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
         return logp - jnp.sum(jnp.log(1 - a**2 + 1e-6), axis=-1)
 
-    def actor_loss(self, critic, critic_target, obs, act, alpha, keys):
+    def actor_loss(self, critic, critic_target, obs, act, alpha, keys, actor=None):
         """SAC's policy loss E[alpha log pi(a|s) - Q(s, a)], a reparameterised from the state, Q the
         ensemble rule over the online critics (replay actions and the candidate key are not used)."""
         k_noise, _, k_sub = keys
