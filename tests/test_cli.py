@@ -300,7 +300,7 @@ RELATION_CASES = [
     (["--buffer-size", "10"], "buffer_size", "--buffer-size=10: it must be an integer of at least --batch-size"),
     (["--critic-subset", "3"], "critic_subset", "--critic-subset=3: it exceeds the ensemble size --critics=2"),
     (["--video-every", "1", "--eval-episodes", "0"], "video_every", "--video-every=1: videos record evaluation"),
-    (["--logprob-rule", "exact"], "logprob_rule", "--logprob-rule='exact': the exact density is the deterministic"),
+    (["--logprob-rule", "exact"], "logprob_rule", "--logprob-rule='exact': the exact density is a deterministic"),
     (["--actor-norm", "renorm"], "actor_norm", "--actor-norm='renorm': batch renormalisation is built for"),
 ]
 #: Rules that an option given explicitly meets first as an option of another policy (config.check_policy_options):

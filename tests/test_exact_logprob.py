@@ -1,4 +1,4 @@
-"""The DDIM sampler's exact log-density (``--sampler ddim --logprob-rule exact``) against closed forms."""
+"""The deterministic samplers' exact log-density (``--sampler ddim|heun --logprob-rule exact``) against closed forms."""
 
 from __future__ import annotations
 
@@ -95,18 +95,74 @@ def test_exact_density_equals_the_jacobian_of_the_whole_sampler_for_a_nonlinear_
     assert clipped.shape == (5,)
 
 
-def test_exact_rule_needs_the_ddim_sampler():
+def gaussian_eps_levels(T):
+    """The same exact denoiser, indexed by the sampler's levels (``diffusion.heun_sample``)."""
+    levels = dfn.sampler_levels(T)
+
+    def eps(x, j):
+        a = levels[j]
+        return jnp.sqrt(1 - a) * (x - jnp.sqrt(a) * MU) / (a * SIGMA**2 + 1 - a)
+
+    return eps
+
+
+def test_the_second_order_sampler_has_the_true_entropy_at_twenty_steps():
+    """Heun's method at the policy's T = 20: within 0.1 nats of the Gaussian's entropy (measured: 0.06 nats wider),
+    where DDIM at the same T is 0.36 nats narrower; the sample moments follow."""
+    T = 20
+    true_entropy = float(np.sum(0.5 * np.log(2 * math.pi * math.e * SIGMA**2)))
+    a, logp, clipped = dfn.heun_sample(gaussian_eps_levels(T), jax.random.PRNGKey(0), (4000, 2), T)
+    assert float(clipped.mean()) < 0.005
+    assert float(-logp.mean()) == pytest.approx(true_entropy, abs=0.1)
+    np.testing.assert_allclose(np.asarray(a).mean(0), MU, atol=0.02)
+    np.testing.assert_allclose(np.asarray(a).std(0), SIGMA, rtol=0.06)
+    _, logp_ddim, _ = dfn.ddim_sample(gaussian_eps(T), jax.random.PRNGKey(0), (4000, 2), T)
+    assert true_entropy - float(-logp_ddim.mean()) > 0.3  # the first-order sampler's error at this T
+
+
+def test_the_second_order_density_is_the_density_of_the_linear_map_it_computes():
+    """With a linear denoiser each Heun step is affine too: the output is N(c, A^2), computed here in float64 from
+    the step's own formula, and the returned log pi is that density at every returned sample."""
+    T = 8
+    levels = np.asarray(dfn.sampler_levels(T), np.float64)
+    A, c = np.ones(2), np.zeros(2)
+
+    def ddim_affine(x_slope, x_shift, a, ap, e_slope, e_shift):  # y = ddim(x, e) with x, e affine in the input
+        ky = np.sqrt(ap) / np.sqrt(a)
+        ke = np.sqrt(1 - ap) - ky * np.sqrt(1 - a)
+        return ky * x_slope + ke * e_slope, ky * x_shift + ke * e_shift
+
+    for i in range(T - 1, -1, -1):
+        a, ap = levels[i + 1], levels[i]
+
+        def eps_affine(slope, shift, lv):  # eps = k (x - sqrt(lv) MU), x = slope z + shift
+            k = np.sqrt(1 - lv) / (lv * SIGMA**2 + 1 - lv)
+            return k * slope, k * (shift - np.sqrt(lv) * MU)
+
+        e1 = eps_affine(A, c, a)
+        y = ddim_affine(A, c, a, ap, *e1)
+        e2 = eps_affine(*y, ap)
+        A, c = ddim_affine(A, c, a, ap, 0.5 * (e1[0] + e2[0]), 0.5 * (e1[1] + e2[1]))
+    a, logp, _ = dfn.heun_sample(gaussian_eps_levels(T), jax.random.PRNGKey(1), (50, 2), T)
+    x = np.asarray(a, np.float64)
+    want = np.sum(-0.5 * ((x - c) / A) ** 2 - np.log(np.abs(A)) - 0.5 * math.log(2 * math.pi), axis=-1)
+    np.testing.assert_allclose(np.asarray(logp), want, rtol=1e-4, atol=1e-3)
+
+
+def test_exact_rule_needs_a_deterministic_sampler():
     with pytest.raises(ConfigError, match="logprob-rule"):
         validate(make_config("paper", logprob_rule="exact"))
     validate(make_config("paper", logprob_rule="exact", sampler="ddim"))
+    validate(make_config("paper", logprob_rule="exact", sampler="heun"))
 
 
 @pytest.mark.slow  # ~27 s on 2 cores: beyond the fast tier's budget
-def test_learner_trains_with_the_exact_rule_and_samples_what_it_scores():
+@pytest.mark.parametrize("sampler", ["ddim", "heun"])
+def test_learner_trains_with_the_exact_rule_and_samples_what_it_scores(sampler):
     cfg = make_config(
         "paper",
         **{**TINY_NETS, "env": "Pendulum-v1", "batch_size": 8, "diffusion_steps": 4},
-        sampler="ddim",
+        sampler=sampler,
         logprob_rule="exact",
     )
     agent = Learner(cfg, 3, 1)

@@ -479,10 +479,10 @@ RELATIONS = (
     ),
     Relation(
         "logprob_rule",
-        "'exact' needs --sampler ddim",
-        lambda c: c.logprob_rule == "exact" and c.sampler != "ddim",
-        "the exact density is the deterministic DDIM sampler's, and --sampler is {sampler}",
-        "Add --sampler ddim, or pick --logprob-rule midpoint.",
+        "'exact' needs --sampler ddim or heun",
+        lambda c: c.logprob_rule == "exact" and c.sampler not in ("ddim", "heun"),
+        "the exact density is a deterministic sampler's, and --sampler is {sampler}",
+        "Add --sampler heun (or ddim), or pick --logprob-rule midpoint.",
     ),
     Relation(
         "actor_norm",

@@ -109,6 +109,52 @@ def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
     return jnp.clip(x, -1.0, 1.0), (logp if with_logp else None), clipped
 
 
+def sampler_levels(T: int):
+    """alpha_bar at the T + 1 levels of the sampler grid, from the cleanest: level j = alpha_bar(t_j); step i of
+    :func:`ddpm_sample` goes from level i + 1 to level i."""
+    return alpha_bar(jnp.linspace(T_MIN, T_END, T + 1))
+
+
+def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
+    """Deterministic second-order sampling and the exact log-density of its output (docs/algorithm.md §6b).
+
+    Heun's method on the probability-flow ODE in DDIM's coordinates (Karras et al. 2022, Algorithm 1: in
+    x / sqrt(ab) against sigma = sqrt((1-ab)/ab) the ODE is d(x/sqrt(ab)) = eps d sigma, and DDIM is its Euler
+    step): step i from level i + 1 to level i of :func:`sampler_levels` takes the DDIM step with the noise
+    prediction at both ends averaged, ``eps = (eps(x, i+1) + eps(x_ddim, i)) / 2``, the last step included.
+    ``eps_fn(x, j)`` predicts the noise at *level* j (0..T), unlike :func:`ddim_sample`'s grid steps. The density
+    is the change of variables through the T steps, each Jacobian from d forward-mode products through both
+    evaluations. Two network evaluations per step; with an exact Gaussian denoiser its output is within 0.1
+    nats of the Gaussian's entropy at T = 20, where DDIM's is 0.36 nats narrower (tests/test_exact_logprob.py).
+    shape ``(..., d)`` -> (a clipped to [-1, 1], log pi (...) of the unclipped output or None, clipped (...))."""
+    levels = sampler_levels(T)
+    d = shape[-1]
+    x = rng.normal(key, shape)
+    logp = jnp.sum(-0.5 * x * x, axis=-1) - 0.5 * d * math.log(2 * math.pi)
+    basis = jnp.eye(d, dtype=x.dtype)
+
+    def step(carry, i):
+        x, logp = carry
+        a, ap = levels[i + 1], levels[i]
+
+        def ddim(x, e):
+            return jnp.sqrt(ap) * (x - jnp.sqrt(1 - a) * e) / jnp.sqrt(a) + jnp.sqrt(1 - ap) * e
+
+        def f(x):
+            e1 = eps_fn(x, i + 1)
+            return ddim(x, 0.5 * (e1 + eps_fn(ddim(x, e1), i)))
+
+        y = f(x)
+        if not with_logp:
+            return (y, logp), None
+        cols = jax.vmap(lambda v: jax.jvp(f, (x,), (jnp.broadcast_to(v, x.shape),))[1])(basis)  # (d, ..., d)
+        return (y, logp - jnp.linalg.slogdet(jnp.moveaxis(cols, 0, -1))[1]), None
+
+    (x, logp), _ = jax.lax.scan(step, (x, logp), jnp.arange(T - 1, -1, -1))
+    clipped = jnp.any(jnp.abs(x) > 1.0, axis=-1)
+    return jnp.clip(x, -1.0, 1.0), (logp if with_logp else None), clipped
+
+
 def sampler_logsnr(T: int):
     """log-SNR at which :func:`ddpm_sample` evaluates step i (the ``alpha_bar`` end of the step)."""
     return logsnr_from_alpha_bar(sampler_grid(T)[1])

@@ -50,17 +50,18 @@ class DiffusionOptions:
     logprob_rule: str = option(
         "paper",
         "Quadrature of the log-probability estimate: 'paper' (each interval at one end, Dong et al.'s rule) or "
-        "'midpoint' (midpoints of an even log-SNR grid; far less biased); or 'exact' (with --sampler ddim: "
+        "'midpoint' (midpoints of an even log-SNR grid; far less biased); or 'exact' (with --sampler ddim or heun: "
         "the change of variables through the deterministic sampler, docs/algorithm.md §6b).",
         GROUP,
         choices=("paper", "midpoint", "exact"),
     )
     sampler: str = option(
         "ddpm",
-        "Action sampler: 'ddpm' (ancestral with x0 clipping, the paper's) or 'ddim' (deterministic, "
-        "Song, Meng and Ermon 2021; the same noise network and grid).",
+        "Action sampler: 'ddpm' (ancestral with x0 clipping, the paper's), 'ddim' (deterministic, Song, Meng and "
+        "Ermon 2021) or 'heun' (deterministic, second order: Heun's method on the probability-flow ODE, Karras et "
+        "al. 2022; two network evaluations per step); the same noise network and grid.",
         GROUP,
-        choices=("ddpm", "ddim"),
+        choices=("ddpm", "ddim", "heun"),
     )
     time_hidden: tuple = option(
         (128, 128), "Hidden sizes of the time-embedding MLP.", GROUP, HIDDEN_SIZES, structural=True

@@ -41,11 +41,25 @@ class DiffusionPolicy:
         h_t = nets.noise_time_features(params, dfn.sampler_logsnr(T), d)  # (T, H)
         return lambda x, i: nets.noise_head(params, h_obs + h_t[i], x)
 
-    def sample(self, params, obs, key):
-        """a ~ pi(.|s) by DDPM with x0 clipping, or deterministic DDIM (``--sampler ddim``). obs (B, S) -> (B, d)."""
+    def _eps_level_fn(self, params, obs):
+        """The noise network at level j (0..T) of the sampler grid (``diffusion.heun_sample``): (x, j) -> eps."""
+        T, d = self.opts.diffusion_steps, self.act_dim
+        h_obs = nets.noise_obs_features(params, obs, d)
+        h_t = nets.noise_time_features(params, dfn.logsnr_from_alpha_bar(dfn.sampler_levels(T)), d)  # (T + 1, H)
+        return lambda x, j: nets.noise_head(params, h_obs + h_t[j], x)
+
+    def _deterministic(self, params, obs, key, with_logp: bool):
+        """``--sampler ddim`` or ``heun``: (a, exact log pi or None)."""
         T, shape = self.opts.diffusion_steps, (*obs.shape[:-1], self.act_dim)
-        if self.opts.sampler == "ddim":
-            return dfn.ddim_sample(self._eps_fn(params, obs), key, shape, T, with_logp=False)[0]
+        if self.opts.sampler == "heun":
+            return dfn.heun_sample(self._eps_level_fn(params, obs), key, shape, T, with_logp=with_logp)[:2]
+        return dfn.ddim_sample(self._eps_fn(params, obs), key, shape, T, with_logp=with_logp)[:2]
+
+    def sample(self, params, obs, key):
+        """a ~ pi(.|s) by DDPM with x0 clipping, or deterministically (``--sampler ddim|heun``); (B, S) -> (B, d)."""
+        if self.opts.sampler != "ddpm":
+            return self._deterministic(params, obs, key, with_logp=False)[0]
+        T, shape = self.opts.diffusion_steps, (*obs.shape[:-1], self.act_dim)
         return dfn.ddpm_sample(self._eps_fn(params, obs), key, shape, T)
 
     def log_prob(self, params, obs, a, key):
@@ -66,11 +80,9 @@ class DiffusionPolicy:
 
     def sample_logp(self, params, obs, key, logp_key):
         """a ~ pi(.|s) by the sampler and log pi(a|s): by Eq. 7 with ``logp_key``, or with ``--logprob-rule exact``
-        the DDIM sampler's exact density of its own sample (``diffusion.ddim_sample``)."""
+        the deterministic sampler's exact density of its own sample (``diffusion.ddim_sample``, ``heun_sample``)."""
         if self.opts.logprob_rule == "exact":
-            shape = (*obs.shape[:-1], self.act_dim)
-            a, logp, _ = dfn.ddim_sample(self._eps_fn(params, obs), key, shape, self.opts.diffusion_steps)
-            return a, logp
+            return self._deterministic(params, obs, key, with_logp=True)
         a = self.sample(params, obs, key)
         return a, self.log_prob(params, obs, a, logp_key)
 
