@@ -1,4 +1,4 @@
-"""What CrossQ's critics and the exact DDIM log-density cost per update, against `lite`, in one process.
+"""What CrossQ's critics, the exact log-densities and QNE's mixture proposal cost per update, against `lite`.
 
     python benchmarks/critic_cost.py --env Hopper-v5 [--updates 20] [--json]
 
@@ -10,7 +10,8 @@ measured side by side compare). The configurations:
 * ``lite`` (MaxEntDP) and ``lite --algo sac``: the references;
 * ``crossq --algo sac`` with critic widths 256, 512 and 1024 (the preset's);
 * ``crossq`` (MaxEntDP: QNE's K candidates through the critics) with widths 256, 512 and 1024;
-* ``lite --sampler ddim --logprob-rule exact``: the exact log-density in place of Eq. 7's estimate.
+* ``lite --sampler ddim|heun --logprob-rule exact``: the exact log-density in place of Eq. 7's estimate;
+* ``lite --actor-target qne-mix``: QNE with the mixture proposal (docs/algorithm.md §5b).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ CONFIGS = [
     *[(f"crossq sac {w}", "crossq", {"algo": "sac", "critic_hidden": (w, w)}) for w in (256, 512, 1024)],
     *[(f"crossq maxentdp {w}", "crossq", {"critic_hidden": (w, w)}) for w in (256, 512, 1024)],
     ("lite ddim exact", "lite", {"sampler": "ddim", "logprob_rule": "exact"}),
+    ("lite heun exact", "lite", {"sampler": "heun", "logprob_rule": "exact"}),
+    ("lite qne-mix", "lite", {"actor_target": "qne-mix"}),
 ]
 
 

@@ -1,10 +1,13 @@
 """Typed, documented configuration and presets, declared once.
 
-Every field of :class:`Config` is one command-line option (``--field-name``) and declares, beside its
-default, its help text, its ``--help`` group, the values it accepts (:class:`Bounds` or ``choices``),
-whether it is structural (shapes the networks) and whether ``--resume`` may change it. From that come
-:func:`validate`, :data:`RESUME_SAFE`, the command line's argument groups (``cli.add_config_options``) and
-the README's options table (``docs_tables``); the few rules between options are :data:`RELATIONS`.
+Every field of :class:`Config` is one command-line option (``--field-name``) and declares (with
+``options.option``), beside its default, its help text, its ``--help`` group, the values it accepts
+(:class:`Bounds` or ``choices``), whether it is structural (shapes the networks) and whether ``--resume`` may
+change it. :class:`SharedOptions` holds those every policy reads; each policy declares its own beside it
+(``policies.POLICY_OPTIONS``), and ``Config`` inherits both. From the declarations come :func:`validate`,
+:data:`RESUME_SAFE`, :func:`check_policy_options`, the command line's argument groups
+(``cli.add_config_options``) and docs/configuration.md's options table (``docs_tables``); the few rules
+between options are :data:`RELATIONS`.
 ``paper`` is the MaxEntDP paper's configuration exactly (the equations and defaults of
 ``docs/algorithm.md``); ``lite`` and ``fast`` are measured cheaper configurations (see
 ``benchmarks/RESULTS.md``).
