@@ -11,7 +11,8 @@ measured side by side compare). The configurations:
 * ``crossq --algo sac`` with critic widths 256, 512 and 1024 (the preset's);
 * ``crossq`` (MaxEntDP: QNE's K candidates through the critics) with widths 256, 512 and 1024;
 * ``lite --sampler ddim|heun --logprob-rule exact``: the exact log-density in place of Eq. 7's estimate;
-* ``lite --actor-target qne-mix``: QNE with the mixture proposal (docs/algorithm.md §5b).
+* ``lite --actor-target qne-mix|qsm|idem``: QNE with the mixture proposal (docs/algorithm.md §5b) and the
+  authors' two other targets (§5).
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ CONFIGS = [
     ("lite ddim exact", "lite", {"sampler": "ddim", "logprob_rule": "exact"}),
     ("lite heun exact", "lite", {"sampler": "heun", "logprob_rule": "exact"}),
     ("lite qne-mix", "lite", {"actor_target": "qne-mix"}),
+    ("lite qsm", "lite", {"actor_target": "qsm"}),
+    ("lite idem", "lite", {"actor_target": "idem"}),
+    ("lite idem K=8", "lite", {"actor_target": "idem", "qne_candidates": 8}),
 ]
 
 

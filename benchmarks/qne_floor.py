@@ -52,15 +52,18 @@ def sampled_entropy(sample, actor, obs, samples: int, seed: int) -> tuple[float,
     return float(np.mean(h)), standard_error(h)
 
 
-def make_step(pol, tx, st, O, A, alpha: float, batch: int):
-    """One jitted actor update (the run's QNE loss and Adam) on a uniform replay batch; the critics stay fixed."""
+def make_step(pol, tx, st, O, A, alpha: float, batch: int, actions: str = "replay"):
+    """One jitted actor update (the run's QNE loss and Adam) on a uniform replay batch; the critics stay fixed.
+    ``actions="policy"`` noises fresh samples of the current policy at the batch's states instead of the replay's
+    actions (a cause measurement: where the denoiser is trained)."""
     n = O.shape[0]
 
     @jax.jit
     def step(actor, opt, key):
         kb, kn, kc, ks = jax.random.split(key, 4)
         b = jax.random.randint(kb, (batch,), 0, n)
-        loss_fn, m = pol.actor_loss(st.critic, st.critic_target, O[b], A[b], alpha, (kn, kc, ks), actor=actor)
+        act = A[b] if actions == "replay" else pol.sample(actor, O[b], jax.random.fold_in(kb, 1))
+        loss_fn, m = pol.actor_loss(st.critic, st.critic_target, O[b], act, alpha, (kn, kc, ks), actor=actor)
         _, g = jax.value_and_grad(loss_fn)(actor)
         upd, opt = tx.update(g, opt, actor)
         return optax.apply_updates(actor, upd), opt, m["train/qne_weight_max"]
@@ -74,6 +77,13 @@ def main() -> None:
     p.add_argument("--alpha", type=float, default=None, help="temperature of QNE's weights (default: the checkpoint's)")
     p.add_argument("--K", default="32,128", help="comma-separated candidate counts")
     p.add_argument("--targets", default=None, help="comma-separated actor targets (default: the run's own)")
+    p.add_argument("--mix-widths", default=None, help="comma-separated --qne-mix-width values of qne-mix (default 1.5)")
+    p.add_argument(
+        "--actions",
+        choices=("replay", "policy"),
+        default="replay",
+        help="the actions the update noises: the replay's (the run's update) or fresh samples of the policy",
+    )
     p.add_argument("--updates", type=int, default=1000)
     p.add_argument("--every", type=int, default=500, help="measure every this many updates")
     p.add_argument("--states", type=int, default=12)
@@ -103,9 +113,12 @@ def main() -> None:
     )
     rows = []
     targets = a.targets.split(",") if a.targets else [cfg.actor_target]
-    for target, K in [(t, k) for t in targets for k in ks]:
-        agent = Learner(dataclasses.replace(cfg, qne_candidates=K, actor_target=target), obs_dim, act_dim)
-        step = make_step(agent.policy, agent.actor_tx, st, O, A, alpha, cfg.batch_size)
+    widths = [float(w) for w in a.mix_widths.split(",")] if a.mix_widths else [cfg.qne_mix_width]
+    runs = [(t, k, w) for t in targets for k in ks for w in (widths if t == "qne-mix" else [cfg.qne_mix_width])]
+    for target, K, width in runs:
+        over = dict(qne_candidates=K, actor_target=target, qne_mix_width=width)
+        agent = Learner(dataclasses.replace(cfg, **over), obs_dim, act_dim)
+        step = make_step(agent.policy, agent.actor_tx, st, O, A, alpha, cfg.batch_size, a.actions)
 
         actor, opt = st.actor, st.actor_opt
         key = jax.random.PRNGKey(a.seed + 7)
@@ -119,11 +132,12 @@ def main() -> None:
                 w_max = float(np.mean(np.asarray(w[-min(len(w), 200) :])))
                 curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max})
                 print(
-                    f"  {target} K={K:5d} after {u:6d} updates: sampled entropy {h:7.3f} +- {se:.3f} | "
+                    f"  {target}{f' width {width:g}' if target == 'qne-mix' else ''} K={K:5d} after {u:6d} updates: "
+                    f"sampled entropy {h:7.3f} +- {se:.3f} | "
                     f"largest QNE weight {w_max:.3f} | {time.perf_counter() - t0:.0f} s",
                     flush=True,
                 )
-        rows.append({"target": target, "K": K, "curve": curve})
+        rows.append({"target": target, "K": K, "mix_width": width, "curve": curve})
     if a.json:
         out = {
             "run_dir": str(a.run_dir),
