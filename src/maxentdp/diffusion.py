@@ -83,28 +83,39 @@ def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
     ``with_logp=False`` skips the Jacobians (log pi is then None).
     """
     ab_prev, ab = sampler_grid(T)
+
+    def step(x, i):
+        a, ap = ab[i], ab_prev[i]
+        eps = eps_fn(x, i)
+        return jnp.sqrt(ap) * (x - jnp.sqrt(1 - a) * eps) / jnp.sqrt(a) + jnp.sqrt(1 - ap) * eps
+
+    return _flow(step, key, shape, T, with_logp)
+
+
+def _flow(step, key, shape, T: int, with_logp: bool):
+    """x_T ~ N(0, I) through the deterministic maps ``step(x, i)``, i = T-1 .. 0, and the log-density of the output
+    by the change of variables: log N(x_T) - sum_i log |det d step / dx|, each d x d Jacobian from d forward-mode
+    products (rows are independent). -> (output clipped to [-1, 1], log pi or None, clipped)."""
     d = shape[-1]
     x = rng.normal(key, shape)
     logp = jnp.sum(-0.5 * x * x, axis=-1) - 0.5 * d * math.log(2 * math.pi)
     basis = jnp.eye(d, dtype=x.dtype)
 
-    def step(carry, i):
+    def scan_step(carry, i):
         x, logp = carry
-        a, ap = ab[i], ab_prev[i]
 
         def f(x):
-            eps = eps_fn(x, i)
-            return jnp.sqrt(ap) * (x - jnp.sqrt(1 - a) * eps) / jnp.sqrt(a) + jnp.sqrt(1 - ap) * eps
+            return step(x, i)
 
         y = f(x)
         if not with_logp:
             return (y, logp), None
-        # column k of every row's Jacobian: the step's directional derivative along e_k (rows are independent)
+        # column k of every row's Jacobian: the step's directional derivative along e_k
         cols = jax.vmap(lambda v: jax.jvp(f, (x,), (jnp.broadcast_to(v, x.shape),))[1])(basis)  # (d, ..., d)
         jac = jnp.moveaxis(cols, 0, -1)  # (..., d_out, d_in)
         return (y, logp - jnp.linalg.slogdet(jac)[1]), None
 
-    (x, logp), _ = jax.lax.scan(step, (x, logp), jnp.arange(T - 1, -1, -1))
+    (x, logp), _ = jax.lax.scan(scan_step, (x, logp), jnp.arange(T - 1, -1, -1))
     clipped = jnp.any(jnp.abs(x) > 1.0, axis=-1)
     return jnp.clip(x, -1.0, 1.0), (logp if with_logp else None), clipped
 
@@ -128,31 +139,17 @@ def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
     nats of the Gaussian's entropy at T = 20, where DDIM's is 0.36 nats narrower (tests/test_exact_logprob.py).
     shape ``(..., d)`` -> (a clipped to [-1, 1], log pi (...) of the unclipped output or None, clipped (...))."""
     levels = sampler_levels(T)
-    d = shape[-1]
-    x = rng.normal(key, shape)
-    logp = jnp.sum(-0.5 * x * x, axis=-1) - 0.5 * d * math.log(2 * math.pi)
-    basis = jnp.eye(d, dtype=x.dtype)
 
-    def step(carry, i):
-        x, logp = carry
+    def step(x, i):
         a, ap = levels[i + 1], levels[i]
 
         def ddim(x, e):
             return jnp.sqrt(ap) * (x - jnp.sqrt(1 - a) * e) / jnp.sqrt(a) + jnp.sqrt(1 - ap) * e
 
-        def f(x):
-            e1 = eps_fn(x, i + 1)
-            return ddim(x, 0.5 * (e1 + eps_fn(ddim(x, e1), i)))
+        e1 = eps_fn(x, i + 1)
+        return ddim(x, 0.5 * (e1 + eps_fn(ddim(x, e1), i)))
 
-        y = f(x)
-        if not with_logp:
-            return (y, logp), None
-        cols = jax.vmap(lambda v: jax.jvp(f, (x,), (jnp.broadcast_to(v, x.shape),))[1])(basis)  # (d, ..., d)
-        return (y, logp - jnp.linalg.slogdet(jnp.moveaxis(cols, 0, -1))[1]), None
-
-    (x, logp), _ = jax.lax.scan(step, (x, logp), jnp.arange(T - 1, -1, -1))
-    clipped = jnp.any(jnp.abs(x) > 1.0, axis=-1)
-    return jnp.clip(x, -1.0, 1.0), (logp if with_logp else None), clipped
+    return _flow(step, key, shape, T, with_logp)
 
 
 def sampler_logsnr(T: int):
