@@ -149,3 +149,12 @@ def test_the_command_line_calls_the_python_api(monkeypatch, tmp_path):
     assert cli.main(argv) == 0
     assert seen["preset"] == "fast" and str(seen["run_dir"]) == str(tmp_path) and seen["_spelling"] == "cli"
     assert {k: seen[k] for k in ("env", "steps", "rnd")} == {"env": "Pendulum-v1", "steps": 500, "rnd": True}
+
+
+def test_a_resumed_run_refuses_a_preset_or_a_configuration_file(tmp_path, capsys):
+    for flag, value in (("--preset", "lite"), ("--config", str(tmp_path / "c.json"))):
+        assert cli.main(["train", "--resume", str(tmp_path / "run"), flag, value]) == 2
+        err = capsys.readouterr().err
+        assert f"{flag} starts a new run" in err and f"Drop {flag}" in err and "Traceback" not in err
+    with pytest.raises(ConfigError, match="preset starts a new run"):
+        maxentdp.train(resume=tmp_path / "run", preset="lite")

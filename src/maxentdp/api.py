@@ -157,7 +157,8 @@ def train(
                 else "seeds cannot be combined with resume: a multi-seed directory resumes all its seeds."
             )
         if config is not None or preset is not None:
-            what, drop = ("--config", "--resume, and pass --run-dir") if cli else ("config", "resume, and pass run_dir")
+            what = ("config", "preset")[config is None]
+            what, drop = (f"--{what}", "--resume, and pass --run-dir") if cli else (what, "resume, and pass run_dir")
             raise ConfigError(
                 f"{what} starts a new run; a resumed run keeps the configuration saved in its run directory. "
                 f"Drop {what} (or drop {drop} for the new run)."
