@@ -1,6 +1,7 @@
 """Where an update's time goes: XLA's own trace of a few updates, summed by executed op.
 
     python benchmarks/profile_update.py --preset paper --env HalfCheetah-v5 [--updates 3] [--top 30]
+                                        [--set 'algo="sac"' ...]
 
 Runs two warm-up updates, then ``--updates`` traced ones under ``jax.profiler.trace`` (a Perfetto
 trace is written to a temporary directory, or ``--keep DIR``), and prints for each executed XLA op
@@ -40,8 +41,13 @@ def main() -> None:
     p.add_argument("--top", type=int, default=30)
     p.add_argument("--layout", default="auto", choices=LAYOUTS)
     p.add_argument("--keep", default=None, help="write the trace here instead of a temporary directory")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="OPTION=JSON", help="""an option over the preset: algo='"sac"'"""
+    )
     a = p.parse_args()
-    cfg = make_config(a.preset, env=a.env).resolved()
+    over = {k: json.loads(v) for k, v in (x.split("=", 1) for x in a.set)}
+    cfg = make_config(a.preset, env=a.env, **{k: tuple(v) if isinstance(v, list) else v for k, v in over.items()})
+    cfg = cfg.resolved()
     env = envs.make_env(a.env)
     od, ad = envs.env_dims(env)
     env.close()
