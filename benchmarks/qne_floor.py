@@ -78,6 +78,7 @@ def main() -> None:
     p.add_argument("--K", default="32,128", help="comma-separated candidate counts")
     p.add_argument("--targets", default=None, help="comma-separated actor targets (default: the run's own)")
     p.add_argument("--mix-widths", default=None, help="comma-separated --qne-mix-width values of qne-mix (default 1.5)")
+    p.add_argument("--clip-target", action="store_true", help="--clip-target for every target (docs/algorithm.md §5)")
     p.add_argument(
         "--actions",
         choices=("replay", "policy"),
@@ -116,7 +117,8 @@ def main() -> None:
     widths = [float(w) for w in a.mix_widths.split(",")] if a.mix_widths else [cfg.qne_mix_width]
     runs = [(t, k, w) for t in targets for k in ks for w in (widths if t == "qne-mix" else [cfg.qne_mix_width])]
     for target, K, width in runs:
-        over = dict(qne_candidates=K, actor_target=target, qne_mix_width=width)
+        clip = a.clip_target or cfg.clip_target
+        over = dict(qne_candidates=K, actor_target=target, qne_mix_width=width, clip_target=clip)
         agent = Learner(dataclasses.replace(cfg, **over), obs_dim, act_dim)
         step = make_step(agent.policy, agent.actor_tx, st, O, A, alpha, cfg.batch_size, a.actions)
 

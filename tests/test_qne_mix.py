@@ -187,3 +187,43 @@ def test_the_learner_trains_with_the_mixture_target():
         assert max(jax.tree_util.tree_leaves(moved)) > 0
         out[target] = float(m["train/actor_loss"])
     assert out["qne"] != out["qne-mix"]
+
+
+def test_clip_target_holds_the_implied_posterior_mean_in_the_box():
+    """--clip-target: eps* <-> mean = (a_t - sqrt(1-ab) eps*) / sqrt(ab); a mean inside the box is kept (to rounding),
+    one outside is clipped onto it, and QNE's target (a convex combination of box candidates) is inside already."""
+    ab = dfn.alpha_bar(jnp.array([[0.2], [0.7], [0.95]]))
+    a_t = jnp.array([[0.1, -0.3], [0.5, 0.2], [-1.2, 2.0]])
+    inside = jnp.array([[0.3, -0.9], [-0.2, 0.6], [0.0, 0.99]])
+    eps_in = (a_t - jnp.sqrt(ab) * inside) / jnp.sqrt(1 - ab)
+    np.testing.assert_allclose(dfn.clip_target_to_box(eps_in, a_t, ab), eps_in, rtol=1e-5, atol=1e-5)
+    outside = jnp.array([[3.0, -0.5], [-7.0, 40.0], [0.2, -1.5]])
+    eps_out = (a_t - jnp.sqrt(ab) * outside) / jnp.sqrt(1 - ab)
+    got = dfn.clip_target_to_box(eps_out, a_t, ab)
+    want_mean = jnp.clip(outside, -1.0, 1.0)
+    np.testing.assert_allclose((a_t - jnp.sqrt(1 - ab) * got) / jnp.sqrt(ab), want_mean, rtol=1e-5, atol=1e-5)
+    eps_k, cand = dfn.qne_candidates(jax.random.PRNGKey(0), a_t, ab, 64)
+    qne, _ = dfn.qne_target(jax.random.normal(jax.random.PRNGKey(1), cand.shape[:-1]), eps_k, 0.1)
+    np.testing.assert_allclose(dfn.clip_target_to_box(qne, a_t, ab), qne, rtol=1e-4, atol=1e-4)
+
+
+def test_a_clipped_gradient_target_stays_on_the_noise_scale():
+    """iDEM's target scales with grad Q / alpha; clipped, the implied mean of every target lies in the box, so that
+    |eps*| <= (|a_t| + sqrt(ab)) / sqrt(1 - ab) per dimension."""
+    from conftest import TINY_NETS
+    from maxentdp.config import make_config
+    from maxentdp.learner import Learner
+
+    obs = jax.random.normal(jax.random.PRNGKey(0), (16, 3))
+    act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (16, 2)))
+    for clip in (False, True):
+        cfg = make_config("paper", **TINY_NETS, env="Pendulum-v1", actor_target="idem", clip_target=clip)
+        agent = Learner(cfg, 3, 2)
+        st = agent.init(jax.random.PRNGKey(2))
+        a_t, ab, _ = dfn.noise_actions(jax.random.PRNGKey(3), act)
+        eps, _ = agent.policy.actor_target(st.critic_target, obs, a_t, ab, 1e-3, jax.random.PRNGKey(4), None)
+        mean = (a_t - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)
+        if clip:
+            assert float(jnp.max(jnp.abs(mean))) <= 1.0 + 1e-4
+        else:  # alpha = 1e-3 makes the unclipped target leave the box
+            assert float(jnp.max(jnp.abs(mean))) > 1.5

@@ -38,6 +38,13 @@ class DiffusionOptions:
         GROUP,
         number(0, lo_open=True, what="the proposal width", fix="For example 1.5."),
     )
+    clip_target: bool = option(
+        False,
+        "Hold the actor target's implied posterior mean E[a_0|a_t] in the action box (eps* recomputed from the "
+        "clipped mean; docs/algorithm.md §5): bounds the gradient targets qsm and idem, and changes nothing for qne.",
+        GROUP,
+        structural=True,
+    )
     logprob_samples: int = option(
         50,
         "N: noise samples per grid step of the log-probability estimate (docs/algorithm.md §6).",

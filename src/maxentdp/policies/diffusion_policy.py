@@ -127,7 +127,10 @@ class DiffusionPolicy:
                 return self.q_reduce(nets.critic_apply(target_params, obs, a), k_sub).sum()
 
             g = jax.grad(q_at)(a_t)
-            return jax.lax.stop_gradient(dfn.qsm_target(g, ab, alpha)), {"w_max": jnp.asarray(0.0)}
+            eps_star = dfn.qsm_target(g, ab, alpha)
+            if o.clip_target:
+                eps_star = dfn.clip_target_to_box(eps_star, a_t, ab)
+            return jax.lax.stop_gradient(eps_star), {"w_max": jnp.asarray(0.0)}
         if proposal is None:
             eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates)  # (B, K, d)
         else:
@@ -152,6 +155,8 @@ class DiffusionPolicy:
         if o.actor_target == "idem":
             gk = jax.grad(lambda a: q_cand(h, a).sum())(a0)
             eps_star = dfn.idem_target(gk, w, ab, alpha)
+        if o.clip_target:
+            eps_star = dfn.clip_target_to_box(eps_star, a_t, ab)
         return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
 
     def eval_action(self, params, critic_target, obs, key):
