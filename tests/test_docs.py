@@ -18,7 +18,8 @@ def test_table_lists_every_option_and_preset_value():
     assert "| `--qne-candidates` | 500 | 32 | 32 | 32 | integer ≥ 1 |  |" in table
     assert "| `--logprob-samples` | 50 | 2 | 2 | 4 |" in table
     rule = (
-        "| `--logprob-rule` | paper | midpoint | midpoint |  | paper, midpoint, exact; 'exact' needs --sampler ddim or heun |"
+        "| `--logprob-rule` | paper | midpoint | midpoint |  | paper, midpoint, exact; "
+        "'exact' needs --sampler ddim or heun |"
     )
     assert rule + "  |" in table
     assert "| `--critic-hidden` | 256,256 |  | 1024,1024 |  | comma-separated integers ≥ 1 |  |" in table
