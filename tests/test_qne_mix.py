@@ -118,6 +118,7 @@ def test_the_mixture_target_reaches_a_narrow_posterior_that_k_candidates_around_
         assert err_mix < 1.1 * err_qne, (err_mix, err_qne)
 
 
+@pytest.mark.slow  # ~24 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("t", [0.3, 0.6, 0.8])
 def test_on_a_two_mode_posterior_the_mixture_target_is_consistent_and_no_worse_than_qne(t):
     """Modes of width 0.1 (a diagonal Gaussian proposal cannot fit two of them at once): with the mixture's exact
@@ -161,6 +162,7 @@ def test_with_no_second_half_it_is_qne():
     np.testing.assert_allclose(cand, cand_q, atol=1e-6)
 
 
+@pytest.mark.slow  # ~25 s on 2 cores: beyond the fast tier's budget
 def test_the_learner_trains_with_the_mixture_target():
     """--actor-target qne-mix through the learner's update (the policy's own parameters reach the target): finite,
     weights that are probabilities, and the actor moves; the same update with the plain target differs."""
@@ -207,6 +209,7 @@ def test_clip_target_holds_the_implied_posterior_mean_in_the_box():
     np.testing.assert_allclose(dfn.clip_target_to_box(qne, a_t, ab), qne, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow  # ~11 s on 2 cores: beyond the fast tier's budget
 def test_a_clipped_gradient_target_stays_on_the_noise_scale():
     """iDEM's target scales with grad Q / alpha; clipped, the implied mean of every target lies in the box, so that
     |eps*| <= (|a_t| + sqrt(ab)) / sqrt(1 - ab) per dimension."""
