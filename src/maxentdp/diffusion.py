@@ -92,6 +92,13 @@ def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
     return _flow(step, key, shape, T, with_logp)
 
 
+def _jacobian_columns(f, x):
+    """f(x) and, for a map that treats each row of x (..., d) on its own, every row's Jacobian by columns:
+    cols[k] = d f / d x_k, the directional derivative along e_k, from d forward-mode products (the value once)."""
+    basis = jnp.eye(x.shape[-1], dtype=x.dtype)
+    return jax.vmap(lambda v: jax.jvp(f, (x,), (jnp.broadcast_to(v, x.shape),)), out_axes=(None, 0))(basis)
+
+
 def _flow(step, key, shape, T: int, with_logp: bool):
     """x_T ~ N(0, I) through the deterministic maps ``step(x, i)``, i = T-1 .. 0, and the log-density of the output
     by the change of variables: log N(x_T) - sum_i log |det d step / dx|, each d x d Jacobian from d forward-mode
@@ -99,19 +106,13 @@ def _flow(step, key, shape, T: int, with_logp: bool):
     d = shape[-1]
     x = rng.normal(key, shape)
     logp = jnp.sum(-0.5 * x * x, axis=-1) - 0.5 * d * math.log(2 * math.pi)
-    basis = jnp.eye(d, dtype=x.dtype)
 
     def scan_step(carry, i):
         x, logp = carry
-
-        def f(x):
-            return step(x, i)
-
-        y = f(x)
+        y = step(x, i)  # the value as computed without the Jacobian, so that both paths sample the same actions
         if not with_logp:
             return (y, logp), None
-        # column k of every row's Jacobian: the step's directional derivative along e_k
-        cols = jax.vmap(lambda v: jax.jvp(f, (x,), (jnp.broadcast_to(v, x.shape),))[1])(basis)  # (d, ..., d)
+        cols = _jacobian_columns(lambda x: step(x, i), x)[1]
         jac = jnp.moveaxis(cols, 0, -1)  # (..., d_out, d_in)
         return (y, logp - jnp.linalg.slogdet(jac)[1]), None
 
@@ -273,10 +274,7 @@ def tweedie_moments(eps_fn, a_t, ab):
     The Jacobian's diagonal comes from d forward-mode derivatives of ``eps_fn``. a_t (..., d), ab (..., 1) ->
     mean (..., d), var (..., d) (the variance as computed: it may be negative or exceed (1-ab)/ab where the
     model is not the denoiser of any distribution)."""
-    d = a_t.shape[-1]
-    eye = jnp.eye(d, dtype=a_t.dtype).reshape(d, *([1] * (a_t.ndim - 1)), d)
-    basis = jnp.broadcast_to(eye, (d, *a_t.shape))  # basis[j]: e_j at every state
-    eps, cols = jax.vmap(lambda v: jax.jvp(eps_fn, (a_t,), (v,)), out_axes=(None, 0))(basis)  # cols[j] = J e_j
+    eps, cols = _jacobian_columns(eps_fn, a_t)  # cols[j] = d eps / d a_t,j
     jac_diag = jnp.diagonal(cols, axis1=0, axis2=-1)  # (..., d): d eps_i / d a_t,i
     mean = (a_t - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)
     var = (1 - ab) / ab * (1 - jnp.sqrt(1 - ab) * jac_diag)
@@ -312,8 +310,7 @@ def mixture_candidates(key, a_t, ab, mean, std, K: int):
     a2 = jnp.clip(m + sd * jnp.where(jnp.isfinite(z2), z2, 0.0), -1.0, 1.0)
     a0 = jnp.concatenate([a1, a2], axis=-2)
     x = a_t[..., None, :]
-    eps_k = (sab * a0 - x) / s1ab  # = eps1 for QNE's own candidates
-    eps_k = jnp.concatenate([eps1, eps_k[..., K1:, :]], axis=-2)
+    eps_k = jnp.concatenate([eps1, (sab * a2 - x) / s1ab], axis=-2)  # QNE's convention for the policy's half too
     sigma_t = s1ab / sab
     lo1, hi1 = (-sab - x) / s1ab, (sab - x) / s1ab  # QNE's truncation bounds, in units of its noise
     # log densities in a_0, each truncated to the box (the common -d/2 log 2 pi dropped from both)
