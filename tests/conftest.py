@@ -137,6 +137,7 @@ def tb_events(run_dir):
 #: matters; a test missing here runs in collection order after them.
 LONGEST_S = {
     "tests/test_learning.py::test_fast_preset_learns_pendulum": 475,
+    "tests/test_multigoal.py::test_maxentdp_heads_for_at_least_three_goals": 231,  # alone, 2026-12-21
     "tests/test_sweep.py::test_ray_sweep_stopped_midway_resumes": 325,
     "tests/test_sweep.py::test_local_sweep_killed_midway_resumes_retries_and_skips": 174,
     "tests/test_fidelity.py::test_fidelity_runs_on_a_checkpoint": 126,

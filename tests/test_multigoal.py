@@ -1,7 +1,5 @@
-"""The multi-goal task (Haarnoja et al. 2017) against hand computations, and its figure and record on tiny runs.
-
-The coverage target of docs/multigoal.md has no test: the measured configurations miss it in one seed of three
-(docs/multigoal.md, "Result")."""
+"""The multi-goal task (Haarnoja et al. 2017) against hand computations, its figure and record on tiny runs, and
+(slow) the coverage target of docs/multigoal.md on a real training run."""
 
 import csv
 import math
@@ -12,7 +10,7 @@ import pytest
 
 import maxentdp
 from conftest import TINY, for_sac
-from maxentdp import cli
+from maxentdp import cli, experiments
 from maxentdp.multigoal import ENV_ID, GOALS, HORIZON, MultiGoalEnv, goal_label
 from maxentdp.report import multigoal as mg
 
@@ -212,3 +210,22 @@ def test_figure_command_refuses_bad_input(tiny_runs, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert cli.main(["multigoal-figure", str(tmp_path / "empty"), "--out", str(tmp_path / "f.png")]) == 2
     assert "No run of maxentdp/MultiGoal-v0" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # 231 s alone on the 2-core VM: the experiment's own MaxEntDP trial
+def test_maxentdp_heads_for_at_least_three_goals(tmp_path):
+    """The target of docs/multigoal.md on seed 0 of the `multigoal` experiment's MaxEntDP trial, as the sweep runs it
+    (6,000 steps, α = 12, 256 x 256 critics): ≥ 10 of 100 rollouts from the origin end at each of at least three
+    goals. The cheapest configuration measured to meet it in all three seeds (docs/multigoal.md): with 128 x 128
+    critics seed 1 ends at two goals, with 64 x 64 seed 0 does."""
+    (trial,) = experiments.load("multigoal", seeds=[0], only=["*/maxentdp-alpha12"]).trials
+    assert trial.config.algo == "maxentdp" and trial.config.critic_hidden == (256, 256)
+    experiments.write_config_file(trial.config, tmp_path / "trial.json")
+    run = tmp_path / "run"
+    maxentdp.train(config=tmp_path / "trial.json", run_dir=run, progress=False, quiet=True)
+    r = mg.analyse(run, "maxentdp-alpha12", 0, episodes=100, samples=50)
+    assert r.step == 6_000
+    labels = [goal_label(g) for g in GOALS] + ["none"]
+    counts = dict(zip(labels, mg.coverage(r.rollouts.goals, len(GOALS))))
+    assert sum(counts.values()) == 100
+    assert mg.goals_covered(counts, 100) >= 3, counts
