@@ -3,6 +3,8 @@
 
 import csv
 import math
+import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -229,3 +231,38 @@ def test_maxentdp_heads_for_at_least_three_goals(tmp_path):
     counts = dict(zip(labels, mg.coverage(r.rollouts.goals, len(GOALS))))
     assert sum(counts.values()) == 100
     assert mg.goals_covered(counts, 100) >= 3, counts
+
+
+def _multigoal_critic():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import multigoal_critic
+    finally:
+        sys.path.pop(0)
+    return multigoal_critic
+
+
+def test_critic_benchmark_sectors_and_boltzmann_by_hand(tiny_runs, capsys):
+    """benchmarks/multigoal_critic.py: the goal sectors by hand; the Boltzmann policy's entropy is that of the
+    uniform density (log 4) at an infinite temperature and its weights are exp(Q/α) normalised; the script runs."""
+    mc = _multigoal_critic()
+    acts = np.array([[1.0, 0.1], [-0.5, 0.0], [0.2, 0.9], [0.0, -1.0], [0.6, 0.6]])
+    assert mc.sector_shares((0, 0), acts) == [0.2, 0.2, 0.2, 0.2]  # (0.6, 0.6) heads at 45°: in no sector
+    assert mc.sector_shares((0, 0), acts, [0.5, 0.1, 0.1, 0.2, 0.1]) == pytest.approx([0.5, 0.1, 0.1, 0.2])
+    assert mc.sector_shares((4.0, 0.0), np.array([[1.0, 0.0]]))[0] == 1.0  # toward (5, 0) from (4, 0)
+    run = tiny_runs / "maxentdp_MultiGoal-v0" / "maxentdp" / "seed0"
+    policy = maxentdp.load(run)
+    h, w, grid = mc.boltzmann(policy, (0.0, 0.0), 1e12, 41)
+    assert h == pytest.approx(math.log(4.0), abs=0.06) and grid.shape == (41 * 41, 2)  # lattice ends: cells 1/4, 1/2
+    h2, w2, _ = mc.boltzmann(policy, (0.0, 0.0), 2.0, 41)
+    import jax.numpy as jnp
+
+    from maxentdp import networks as nets
+
+    obs = np.zeros((len(grid), 2), np.float32)
+    q = np.asarray(jnp.min(nets.critic_apply(policy._state.critic_target, obs, grid), 0))
+    ref = np.exp((q - q.max()) / 2.0)
+    assert np.allclose(w2, ref / ref.sum(), rtol=1e-4) and h2 <= h + 1e-6
+    mc.main([str(run), "--grid", "21", "--samples", "30"])
+    out = capsys.readouterr().out
+    assert out.count("Boltzmann H") == 3 and "shares: Boltzmann" in out
