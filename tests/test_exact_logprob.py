@@ -181,3 +181,24 @@ def test_learner_trains_with_the_exact_rule_and_samples_what_it_scores(sampler):
     }
     _, m = agent.update(st, batch)
     assert bool(m["ok"]) and float(m["train/logp_next"]) == pytest.approx(float(logp[::-1].mean()), abs=5.0)
+    assert 0.0 <= float(m["train/clipped_next"]) <= 1.0
+
+
+def test_the_clipped_share_is_read_off_the_actions_and_logged_with_the_exact_rule_only():
+    """The learner's ``train/clipped_next`` counts the actions on the box's boundary: exactly the sampler's own
+    record of the outputs it clipped (an unclipped output at exactly +-1 has probability 0)."""
+
+    _, ab = dfn.sampler_grid(10)
+
+    def eps_fn(x, i):  # the exact denoiser of N(0, 0.7^2 I): about 39 % of its samples leave the box [-1, 1]^3
+        return jnp.sqrt(1 - ab[i]) * x / (ab[i] * 0.49 + 1 - ab[i])
+
+    a, _, clipped = dfn.ddim_sample(eps_fn, jax.random.PRNGKey(3), (2000, 3), 10)
+    on_edge = jnp.any(jnp.abs(a) >= 1.0, axis=-1)
+    assert 0.05 < float(clipped.mean()) < 0.95
+    np.testing.assert_array_equal(np.asarray(on_edge), np.asarray(clipped))
+    names = {
+        r: Learner(make_config("fast", **TINY_NETS, **o), 3, 1).metric_names
+        for r, o in (("exact", dict(sampler="ddim", logprob_rule="exact")), ("midpoint", dict(sampler="ddim")))
+    }
+    assert "train/clipped_next" in names["exact"] and "train/clipped_next" not in names["midpoint"]

@@ -82,6 +82,7 @@ _CONDITIONS = (
     ("with `--auto-alpha`", {"auto_alpha": True}),
     ("with `--rnd`", {"rnd": True}),
     ("with `--ucb-coef` > 0", {"ucb_coef": 0.1}),
+    ("with `--logprob-rule exact`", {"sampler": "ddim", "logprob_rule": "exact"}),
 )
 
 

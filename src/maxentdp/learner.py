@@ -305,6 +305,12 @@ class Learner:
             a_next = pi.sample(st.actor, nobs, k_next)
             logp = jnp.zeros(nobs.shape[:-1])
 
+        # The exact density is that of the sampler's unclipped output (docs/algorithm.md §6b): how often the
+        # actions taken are not what it describes.
+        clip_m = {}
+        if c.logprob_rule == "exact" and c.algo != "sac":
+            clip_m["train/clipped_next"] = jnp.mean(jnp.any(jnp.abs(a_next) >= 1.0, axis=-1))
+
         def target_of(q_next):
             return jax.lax.stop_gradient(
                 soft_target(rew, batch["terminated"], q_next, logp, alpha, c.gamma, c.entropy_backup)
@@ -383,6 +389,7 @@ class Learner:
                 "train/target_mean": y.mean(),
                 "train/logp_next": logp.mean(),
                 "train/entropy": -logp.mean(),
+                **clip_m,
                 **am,
                 "temperature/alpha": alpha,
                 "temperature/alpha_ratio": alpha / self.alpha_ref,

@@ -41,6 +41,9 @@ METRIC_MEANINGS = {
     "train/entropy": "`−train/logp_next`: the policy-entropy estimate on replayed next states (for a diffusion "
     "policy it overstates the entropy of the sampled actions: by 1–4 nats on trained MuJoCo policies whose QNE "
     "weights are near one-hot, 0.4 on one whose weights are spread; docs/algorithm.md §6)",
+    "train/clipped_next": "fraction of the next actions a' on the action box's boundary: the sampler clipped them, "
+    "and the exact density is that of the unclipped output "
+    "([algorithm §6b]({alg}#6b-the-exact-log-density-of-a-deterministic-sampler-sampler-ddim-logprob-rule-exact))",
     "train/qne_weight_max": "mean over the batch of the largest QNE softmax weight (1/K = uniform, 1 = one "
     "candidate takes all)",
     "temperature/alpha": "temperature α used by this update (fixed unless `--auto-alpha`)",
