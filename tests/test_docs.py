@@ -56,12 +56,13 @@ def test_metrics_table_lists_the_columns_a_run_writes():
     from maxentdp.metric_names import metric_columns
 
     rows = dict(docs_tables.metric_rows())
-    cfg = make_config("fast", auto_alpha=True, rnd=True, ucb_coef=0.1)
+    cfg = make_config("fast", auto_alpha=True, rnd=True, ucb_coef=0.1, sampler="ddim", logprob_rule="exact")
     header = metric_columns(Learner(cfg, 3, 2))
     assert list(rows)[: len(header)] == header  # every column, in metrics.csv's order
     assert rows["train/critic_loss"] == rows["train/episodes"] == rows["eval/return_mean"] == "always"
     assert rows["temperature/alpha_loss"] == "with `--auto-alpha`" and rows["explore/rnd_loss"] == "with `--rnd`"
     assert rows["explore/q_std"] == "with `--ucb-coef` > 0" and rows["perf/update_share"] == "TensorBoard only"
+    assert rows["train/clipped_next"] == "with `--logprob-rule exact`"
     # a metric without a meaning (or a meaning without a metric) is refused, not rendered as a blank cell
     from maxentdp.metric_names import METRIC_MEANINGS
 
