@@ -48,7 +48,9 @@ actions are the policy's own samples a ~ pi(.|s), as in the critic target. Five 
    ``diffusion_steps`` and, for a diffusion policy, at 10x as many), their entropy by two estimators that see only
    the actions (``sample_entropy``: the sum of the d marginal histogram entropies, an upper bound of the joint
    entropy, and the Kozachenko-Leonenko nearest-neighbour estimate), beside -E[log pi] at ``--sampler-logp`` of
-   those actions per state (the log pi reference of 1.; a Gaussian policy's exact log pi). The latter is the
+   those actions per state (the log pi reference of 1.; a Gaussian policy's exact log pi; for a run with
+   ``--sampler ddim|heun``, that sampler, and with ``--logprob-rule exact`` its own exact density of as many
+   further draws, docs/algorithm.md §6b). The latter is the
    cross-entropy of the sampler's distribution and the density log pi describes: it equals the entropy only
    where the two are the same distribution and exceeds it otherwise (by their KL divergence), so a gap is what the
    entropy backup and the temperature's loss mistake for entropy. On a Gaussian (SAC) run the gap is 0 up to the
@@ -473,14 +475,27 @@ class Fidelity:
                 return a, lp[:n_logp]
 
             return jax.jit(gauss)
-        d = self.act_dim
+        d, sampler, exact = self.act_dim, self.cfg.sampler, self.cfg.logprob_rule == "exact"
+        # the level grid the sampler's network evaluations use (heun: T + 1 levels, the others: T steps)
+        logsnr = dfn.logsnr_from_alpha_bar(dfn.sampler_levels(T)) if sampler == "heun" else dfn.sampler_logsnr(T)
+        flow = {"ddim": dfn.ddim_sample, "heun": dfn.heun_sample}.get(sampler)
 
         def f(actor, obs, key):
             ks, kl = jax.random.split(key)
             h_obs = nets.noise_obs_features(actor, obs, d)
-            h_t = nets.noise_time_features(actor, dfn.sampler_logsnr(T), d)
+            h_t = nets.noise_time_features(actor, logsnr, d)
+
+            def eps(x, i):
+                return nets.noise_head(actor, h_obs + h_t[i], x)
+
             with nets.matmul_precision("float32"):
-                a = dfn.ddpm_sample(lambda x, i: nets.noise_head(actor, h_obs + h_t[i], x), ks, (*obs.shape[:-1], d), T)
+                if flow is None:
+                    a = dfn.ddpm_sample(eps, ks, (*obs.shape[:-1], d), T)
+                else:
+                    a = flow(eps, ks, (*obs.shape[:-1], d), T, with_logp=False)[0]
+                    if exact:  # the sampler's own density, of n_logp further draws (their Jacobians are the cost)
+                        h_n = h_obs[:n_logp]
+                        return a, flow(lambda x, i: nets.noise_head(actor, h_n + h_t[i], x), kl, (n_logp, d), T)[1]
             return a, self._logp_fn(ref_N, ref_T, "midpoint")(actor, obs[:n_logp], a[:n_logp], kl)
 
         return jax.jit(f)
@@ -522,7 +537,16 @@ class Fidelity:
             "samples": M,
             "states": n_states,
             "logp_actions": n_logp,
-            "logp": f"midpoint N={ref_N} T={ref_T}" if diffusion else "exact",
+            "sampler": self.cfg.sampler if diffusion else "gaussian",
+            "logp": (
+                (
+                    "exact (the sampler's own density)"
+                    if self.cfg.logprob_rule == "exact"
+                    else f"midpoint N={ref_N} T={ref_T}"
+                )
+                if diffusion
+                else "exact"
+            ),
             "bins": bins,
             "uniform_entropy": float(self.act_dim * np.log(2.0)),
             "rows": rows,

@@ -192,6 +192,32 @@ def truncated_gaussian(c, s):
     return h, log_z
 
 
+@pytest.mark.slow  # ~18 s on 2 cores
+def test_sampler_entropy_uses_the_runs_own_deterministic_sampler_and_exact_density(tmp_path):
+    """Measurement 4 on a run with --sampler ddim --logprob-rule exact (the committed tiny run's networks, its
+    configuration switched): the sampler's own exact density, not the Eq. 7 reference."""
+    run = tmp_path / "run"
+    shutil.copytree(ROOT / "tests" / "fixtures" / "run_v1", run)
+    meta = json.loads((run / "config.json").read_text())
+    meta["config"].update(sampler="ddim", logprob_rule="exact")
+    (run / "config.json").write_text(json.dumps(meta))
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "fidelity.py"), "--run-dir", str(run), "--states", "4",
+           "--recent", "60", "--target-only", "--target-samples", "0", "--sampler-samples", "256",
+           "--sampler-states", "2", "--sampler-logp", "4", "--ref-N", "4", "--ref-T", "8", "--json"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    smp = json.loads(done.stdout.strip().splitlines()[-1])["sampler"]
+    assert smp["sampler"] == "ddim" and smp["logp"].startswith("exact")
+    assert [r["sampler_steps"] for r in smp["rows"]] == [
+        meta["config"]["diffusion_steps"],
+        10 * meta["config"]["diffusion_steps"],
+    ]
+    for r in smp["rows"]:
+        assert np.isfinite(r["cross_entropy_mean"]) and r["gap_mean"] == pytest.approx(
+            r["cross_entropy_mean"] - r["marginal_sum_mean"], abs=1e-9
+        )
+
+
 def _import_fidelity():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
