@@ -485,17 +485,16 @@ class Fidelity:
             h_obs = nets.noise_obs_features(actor, obs, d)
             h_t = nets.noise_time_features(actor, logsnr, d)
 
-            def eps(x, i):
-                return nets.noise_head(actor, h_obs + h_t[i], x)
+            def eps_at(h):  # the noise network at the states of the rows of h
+                return lambda x, i: nets.noise_head(actor, h + h_t[i], x)
 
             with nets.matmul_precision("float32"):
                 if flow is None:
-                    a = dfn.ddpm_sample(eps, ks, (*obs.shape[:-1], d), T)
+                    a = dfn.ddpm_sample(eps_at(h_obs), ks, (*obs.shape[:-1], d), T)
                 else:
-                    a = flow(eps, ks, (*obs.shape[:-1], d), T, with_logp=False)[0]
+                    a = flow(eps_at(h_obs), ks, (*obs.shape[:-1], d), T, with_logp=False)[0]
                     if exact:  # the sampler's own density, of n_logp further draws (their Jacobians are the cost)
-                        h_n = h_obs[:n_logp]
-                        return a, flow(lambda x, i: nets.noise_head(actor, h_n + h_t[i], x), kl, (n_logp, d), T)[1]
+                        return a, flow(eps_at(h_obs[:n_logp]), kl, (n_logp, d), T)[1]
             return a, self._logp_fn(ref_N, ref_T, "midpoint")(actor, obs[:n_logp], a[:n_logp], kl)
 
         return jax.jit(f)
@@ -533,20 +532,18 @@ class Fidelity:
                     "gap_se": se(xent - marg),
                 }
             )
+        if not diffusion:
+            logp = "exact"
+        elif self.cfg.logprob_rule == "exact":
+            logp = "exact (the sampler's own density)"
+        else:
+            logp = f"midpoint N={ref_N} T={ref_T}"
         return {
             "samples": M,
             "states": n_states,
             "logp_actions": n_logp,
             "sampler": self.cfg.sampler if diffusion else "gaussian",
-            "logp": (
-                (
-                    "exact (the sampler's own density)"
-                    if self.cfg.logprob_rule == "exact"
-                    else f"midpoint N={ref_N} T={ref_T}"
-                )
-                if diffusion
-                else "exact"
-            ),
+            "logp": logp,
             "bins": bins,
             "uniform_entropy": float(self.act_dim * np.log(2.0)),
             "rows": rows,

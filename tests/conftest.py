@@ -132,6 +132,19 @@ def tb_events(run_dir):
 # Longest tests first, spread over the workers
 # ----------------------------------------------------------------------------------------------
 
+
+def import_benchmark(name: str):
+    """The module ``benchmarks/<name>.py`` (the benchmarks are scripts, not a package): imported with the
+    benchmarks directory on the path for the import only (a script imports its siblings, as fidelity.py does)."""
+    import importlib
+
+    sys.path.insert(0, os.path.join(os.path.dirname(HERE), "benchmarks"))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.pop(0)
+
+
 #: The suite's longest tests (node id without parameters) and their seconds in the clean-clone `.ci/run` of
 #: 2026-12-18 on a slow 2-core VM (`--durations`; a parametrised test: about its average case). Only their order
 #: matters; a test missing here runs in collection order after them.

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import import_benchmark
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -219,9 +221,4 @@ def test_sampler_entropy_uses_the_runs_own_deterministic_sampler_and_exact_densi
 
 
 def _import_fidelity():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import fidelity
-    finally:
-        sys.path.pop(0)
-    return fidelity
+    return import_benchmark("fidelity")

@@ -3,15 +3,13 @@
 
 import csv
 import math
-import sys
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import maxentdp
-from conftest import TINY, for_sac
+from conftest import TINY, for_sac, import_benchmark
 from maxentdp import cli, experiments
 from maxentdp.multigoal import ENV_ID, GOALS, HORIZON, MultiGoalEnv, goal_label
 from maxentdp.report import multigoal as mg
@@ -233,19 +231,10 @@ def test_maxentdp_heads_for_at_least_three_goals(tmp_path):
     assert mg.goals_covered(counts, 100) >= 3, counts
 
 
-def _multigoal_critic():
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    try:
-        import multigoal_critic
-    finally:
-        sys.path.pop(0)
-    return multigoal_critic
-
-
 def test_critic_benchmark_sectors_and_boltzmann_by_hand(tiny_runs, capsys):
     """benchmarks/multigoal_critic.py: the goal sectors by hand; the Boltzmann policy's entropy is that of the
     uniform density (log 4) at an infinite temperature and its weights are exp(Q/α) normalised; the script runs."""
-    mc = _multigoal_critic()
+    mc = import_benchmark("multigoal_critic")
     acts = np.array([[1.0, 0.1], [-0.5, 0.0], [0.2, 0.9], [0.0, -1.0], [0.6, 0.6]])
     assert mc.sector_shares((0, 0), acts) == [0.2, 0.2, 0.2, 0.2]  # (0.6, 0.6) heads at 45°: in no sector
     assert mc.sector_shares((0, 0), acts, [0.5, 0.1, 0.1, 0.2, 0.1]) == pytest.approx([0.5, 0.1, 0.1, 0.2])
