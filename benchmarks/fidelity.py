@@ -260,7 +260,7 @@ class Fidelity:
 
     # --- log pi --------------------------------------------------------------------------------
     def _logp_fn(self, N: int, T: int, rule: str):
-        agent, d = self.agent, self.act_dim
+        d, squash = self.act_dim, self.cfg.squash == "tanh"
 
         def f(actor, obs, a, key):
             h_obs = nets.noise_obs_features(actor, obs, d)[..., None, :]
@@ -269,9 +269,11 @@ class Fidelity:
                 return nets.noise_head(actor, h_obs + nets.noise_time_features(actor, logsnr, d), a_t)
 
             with nets.matmul_precision("float32"):
+                if squash:  # the estimate in u = atanh(a) and tanh's log-Jacobian (docs/algorithm.md §6c)
+                    u = dfn.squash_inverse(a, dfn.SCORE_BOUND)
+                    return dfn.log_prob(eps_fn, key, u, N, T, rule, True, clip_x0=False) - dfn.tanh_log_det(u)
                 return dfn.log_prob(eps_fn, key, a, N, T, rule, map_steps=True)
 
-        del agent
         return jax.jit(f)
 
     def logp(self, N, T, rule, key):
@@ -476,6 +478,7 @@ class Fidelity:
 
             return jax.jit(gauss)
         d, sampler, exact = self.act_dim, self.cfg.sampler, self.cfg.logprob_rule == "exact"
+        squash = self.cfg.squash == "tanh"
         # the level grid the sampler's network evaluations use (heun: T + 1 levels, the others: T steps)
         logsnr = dfn.logsnr_from_alpha_bar(dfn.sampler_levels(T)) if sampler == "heun" else dfn.sampler_logsnr(T)
         flow = {"ddim": dfn.ddim_sample, "heun": dfn.heun_sample}.get(sampler)
@@ -492,9 +495,9 @@ class Fidelity:
                 if flow is None:
                     a = dfn.ddpm_sample(eps_at(h_obs), ks, (*obs.shape[:-1], d), T)
                 else:
-                    a = flow(eps_at(h_obs), ks, (*obs.shape[:-1], d), T, with_logp=False)[0]
+                    a = flow(eps_at(h_obs), ks, (*obs.shape[:-1], d), T, False, squash)[0]
                     if exact:  # the sampler's own density, of n_logp further draws (their Jacobians are the cost)
-                        return a, flow(eps_at(h_obs[:n_logp]), kl, (n_logp, d), T)[1]
+                        return a, flow(eps_at(h_obs[:n_logp]), kl, (n_logp, d), T, True, squash)[1]
             return a, self._logp_fn(ref_N, ref_T, "midpoint")(actor, obs[:n_logp], a[:n_logp], kl)
 
         return jax.jit(f)

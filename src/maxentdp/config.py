@@ -488,6 +488,21 @@ RELATIONS = (
         "Add --sampler heun (or ddim), or pick --logprob-rule midpoint.",
     ),
     Relation(
+        "squash",
+        "'tanh' needs --sampler ddim or heun",
+        lambda c: c.squash == "tanh" and c.sampler not in ("ddim", "heun"),
+        "DDPM clips its x0 estimate to the box, which has no meaning for u = atanh(a), and --sampler is {sampler}",
+        "Add --sampler heun (or ddim), or leave --squash out.",
+    ),
+    Relation(
+        "squash",
+        "'tanh' not with --actor-target qne-mix or --clip-target",
+        lambda c: c.squash == "tanh" and (c.actor_target == "qne-mix" or c.clip_target),
+        "qne-mix's proposal and --clip-target are built for the box, not for u = atanh(a) "
+        "(--actor-target is {actor_target}, --clip-target is {clip_target})",
+        "Use --actor-target qne, qsm or idem without --clip-target, or leave --squash out.",
+    ),
+    Relation(
         "actor_norm",
         "'renorm' needs --algo sac",
         lambda c: c.actor_norm != "none" and c.algo != "sac",

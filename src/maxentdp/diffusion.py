@@ -65,7 +65,7 @@ def ddpm_sample(eps_fn, key, shape, T: int):
     return jnp.clip(x, -1.0, 1.0)
 
 
-def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
+def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool = False):
     """Deterministic DDIM sampling and the exact log-density of its output (docs/algorithm.md §6b).
 
     DDIM with eta = 0 (Song, Meng and Ermon 2021, Eq. 12) on the sampler grid of :func:`ddpm_sample`:
@@ -80,7 +80,8 @@ def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
     sampler's own samples, whatever the noise network; the returned actions are clipped to [-1, 1] and
     the density is that of the unclipped output (the fraction clipped is the third result).
     ``eps_fn(x, i)`` as in :func:`ddpm_sample`; shape ``(..., d)`` -> (a, log pi (...), clipped (...)).
-    ``with_logp=False`` skips the Jacobians (log pi is then None).
+    ``with_logp=False`` skips the Jacobians (log pi is then None). ``squash=True`` returns tanh of the output and
+    its density instead (:func:`_flow`; docs/algorithm.md §6c).
     """
     ab_prev, ab = sampler_grid(T)
 
@@ -89,7 +90,7 @@ def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
         eps = eps_fn(x, i)
         return jnp.sqrt(ap) * (x - jnp.sqrt(1 - a) * eps) / jnp.sqrt(a) + jnp.sqrt(1 - ap) * eps
 
-    return _flow(step, key, shape, T, with_logp)
+    return _flow(step, key, shape, T, with_logp, squash)
 
 
 def _jacobian_columns(f, x):
@@ -99,10 +100,14 @@ def _jacobian_columns(f, x):
     return jax.vmap(lambda v: jax.jvp(f, (x,), (jnp.broadcast_to(v, x.shape),)), out_axes=(None, 0))(basis)
 
 
-def _flow(step, key, shape, T: int, with_logp: bool):
+def _flow(step, key, shape, T: int, with_logp: bool, squash: bool = False):
     """x_T ~ N(0, I) through the deterministic maps ``step(x, i)``, i = T-1 .. 0, and the log-density of the output
     by the change of variables: log N(x_T) - sum_i log |det d step / dx|, each d x d Jacobian from d forward-mode
-    products (rows are independent). -> (output clipped to [-1, 1], log pi or None, clipped)."""
+    products (rows are independent). -> (output clipped to [-1, 1], log pi or None, clipped).
+
+    ``squash=True``: the output u goes through tanh instead of the clip, and its density through tanh's Jacobian,
+    log pi(tanh u) = log p(u) - :func:`tanh_log_det` (u) (docs/algorithm.md §6c), so the density is that of the
+    action returned; "clipped" then marks the outputs that tanh rounds to +-1 in floating point."""
     d = shape[-1]
     x = rng.normal(key, shape)
     logp = jnp.sum(-0.5 * x * x, axis=-1) - 0.5 * d * math.log(2 * math.pi)
@@ -117,6 +122,9 @@ def _flow(step, key, shape, T: int, with_logp: bool):
         return (y, logp - jnp.linalg.slogdet(jac)[1]), None
 
     (x, logp), _ = jax.lax.scan(scan_step, (x, logp), jnp.arange(T - 1, -1, -1))
+    if squash:
+        a = jnp.tanh(x)
+        return a, (logp - tanh_log_det(x) if with_logp else None), jnp.any(jnp.abs(a) >= 1.0, axis=-1)
     clipped = jnp.any(jnp.abs(x) > 1.0, axis=-1)
     return jnp.clip(x, -1.0, 1.0), (logp if with_logp else None), clipped
 
@@ -127,7 +135,7 @@ def sampler_levels(T: int):
     return alpha_bar(jnp.linspace(T_MIN, T_END, T + 1))
 
 
-def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
+def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool = False):
     """Deterministic second-order sampling and the exact log-density of its output (docs/algorithm.md §6b).
 
     Heun's method on the probability-flow ODE in DDIM's coordinates (Karras et al. 2022, Algorithm 1: in
@@ -138,7 +146,8 @@ def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
     is the change of variables through the T steps, each Jacobian from d forward-mode products through both
     evaluations. Two network evaluations per step; with an exact Gaussian denoiser its output is within 0.1
     nats of the Gaussian's entropy at T = 20, where DDIM's is 0.36 nats narrower (tests/test_exact_logprob.py).
-    shape ``(..., d)`` -> (a clipped to [-1, 1], log pi (...) of the unclipped output or None, clipped (...))."""
+    shape ``(..., d)`` -> (a clipped to [-1, 1], log pi (...) of the unclipped output or None, clipped (...));
+    ``squash`` as in :func:`ddim_sample`."""
     levels = sampler_levels(T)
 
     def step(x, i):
@@ -150,7 +159,7 @@ def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True):
         e1 = eps_fn(x, i + 1)
         return ddim(x, 0.5 * (e1 + eps_fn(ddim(x, e1), i)))
 
-    return _flow(step, key, shape, T, with_logp)
+    return _flow(step, key, shape, T, with_logp, squash)
 
 
 def sampler_logsnr(T: int):
@@ -190,7 +199,7 @@ def clipped_eps(a_t, eps_hat, ab):
     return (a_t - jnp.sqrt(ab) * x0) / jnp.sqrt(1 - ab)
 
 
-def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: bool = False):
+def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: bool = False, clip_x0: bool = True):
     """Estimate log pi(a|s) by MaxEntDP's estimate (Dong et al. 2025; docs/algorithm.md §6).
 
     ``a`` is ``(..., d)``. The estimate is a sum over the T grid steps of ``logprob_grid``; step i
@@ -198,7 +207,8 @@ def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: boo
     ``eps_fn(a_t, logsnr)`` with that step's noisy actions ``a_t`` ``(..., N, d)`` and its log-SNR (a
     scalar). The steps run as one batch (``vmap``) or, with ``map_steps``, one after the other
     (``lax.map``: each step's activations stay in cache and no (..., T, N, d) array is ever made);
-    the two give the same numbers. Returns ``(...)``.
+    the two give the same numbers. ``clip_x0=False`` uses the network's noise as it is, without the x0 clipping to
+    [-1, 1] (for a model of the unbounded u of ``--squash tanh``, docs/algorithm.md §6c). Returns ``(...)``.
     """
     d = a.shape[-1]
     ab, w = logprob_grid(T, rule)
@@ -206,7 +216,8 @@ def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: boo
     def step(i, abi, lsnr):
         eps = rng.normal(jax.random.fold_in(key, i), (*a.shape[:-1], N, d))
         a_t = jnp.sqrt(abi) * a[..., None, :] + jnp.sqrt(1 - abi) * eps  # (..., N, d)
-        eps_t = clipped_eps(a_t, eps_fn(a_t, lsnr), abi)
+        eps_hat = eps_fn(a_t, lsnr)
+        eps_t = clipped_eps(a_t, eps_hat, abi) if clip_x0 else eps_hat
         return jnp.mean(jnp.sum((eps - eps_t) ** 2, axis=-1), axis=-1)  # (...)
 
     xs = (jnp.arange(T), ab, logsnr_from_alpha_bar(ab))
@@ -229,24 +240,25 @@ def noise_actions(key, a):
     return jnp.sqrt(ab) * a + jnp.sqrt(1 - ab) * eps, ab, eps
 
 
-def qne_candidates(key, a_t, ab, K: int):
+def qne_candidates(key, a_t, ab, K: int, bound: float = 1.0):
     """Step 2 of QNE: K clean candidates around a_t with truncated-normal noise.
 
     ``a_0^k = (a_t + sqrt(1 - ab) eps^k) / sqrt(ab)`` with eps^k standard normal truncated so that
-    a_0^k lies in [-1, 1]^d; where the truncated draw is not finite, a clipped standard normal.
-    a_t (..., d), ab (..., 1) -> eps^k (..., K, d), a_0^k (..., K, d).
+    a_0^k lies in [-1, 1]^d (``[-bound, bound]^d``); where the truncated draw is not finite, a clipped standard
+    normal. a_t (..., d), ab (..., 1) -> eps^k (..., K, d), a_0^k (..., K, d).
     """
     sab, s1ab = jnp.sqrt(ab)[..., None, :], jnp.sqrt(1 - ab)[..., None, :]
     x = a_t[..., None, :]
-    lo = (-sab - x) / s1ab
-    hi = (sab - x) / s1ab
+    edge = sab if bound == 1.0 else bound * sab
+    lo = (-edge - x) / s1ab
+    hi = (edge - x) / s1ab
     shape = (*a_t.shape[:-1], K, a_t.shape[-1])
     k1, k2 = jax.random.split(key)
     # Bounds go in unbroadcast, (..., 1, d): the error functions run once per state, not per candidate.
     eps_k = rng.truncated_normal(k1, lo, hi, shape)
     fallback = jnp.clip(rng.normal(k2, shape), lo, hi)
     eps_k = jnp.where(jnp.isfinite(eps_k), eps_k, fallback)
-    a0 = jnp.clip((x + s1ab * eps_k) / sab, -1.0, 1.0)
+    a0 = jnp.clip((x + s1ab * eps_k) / sab, -bound, bound)
     return eps_k, a0
 
 
@@ -358,3 +370,34 @@ def idem_target(grad_q_k, w, ab, alpha):
     """iDEM: the softmax-weighted candidate gradients, eps* = -(sqrt(1-ab)/sqrt(ab)) sum_k w_k grad Q(a_0^k) / alpha."""
     score = jnp.sum(w[..., None] * grad_q_k, axis=-2) / alpha / jnp.sqrt(ab)
     return -jnp.sqrt(1 - ab) * score
+
+
+# ------------------------------------------------------------------------------------------------
+# Squashing by tanh (--squash tanh; docs/algorithm.md §6c)
+# ------------------------------------------------------------------------------------------------
+
+# Replay actions are held within +-REPLAY_BOUND before atanh, so the model's u of a replay action and QNE's
+# candidates lie within +-atanh(REPLAY_BOUND) = +-3.80; given actions are scored within +-(1 - 1e-6) (u <= 7.25).
+REPLAY_BOUND = 0.999
+SCORE_BOUND = 1.0 - 1e-6
+U_BOUND = math.atanh(REPLAY_BOUND)
+
+
+def tanh_log_det(u):
+    """log |det d tanh(u) / du| = sum_i log(1 - tanh(u_i)^2), written 2 (log 2 - u - softplus(-2u)) so that it is
+    finite for any u (the form of SAC's squashing, Haarnoja et al. 2018, Appendix C). (..., d) -> (...)."""
+    return jnp.sum(2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+
+
+def squash_inverse(a, bound: float = REPLAY_BOUND):
+    """u = atanh(a) of actions a in the box, held within +-bound first (atanh(+-1) is infinite)."""
+    return jnp.arctanh(jnp.clip(a, -bound, bound))
+
+
+def squashed_qne_target(q_values, eps_k, u0, alpha):
+    """QNE in u = atanh(a) (docs/algorithm.md §6c): the target density of u is the Boltzmann policy of the action
+    pulled back through tanh, pi*(u) ∝ exp(Q(s, tanh u) / alpha) |det d tanh / du|, so the candidates' weights gain
+    the log-Jacobian: eps* = -sum_k w_k eps^k, w = softmax(Q_k / alpha + tanh_log_det(u_0^k)).
+
+    q_values (..., K) at a = tanh(u_0^k), eps_k (..., K, d), u0 (..., K, d) -> eps* (..., d), weights (..., K)."""
+    return mixture_qne_target(q_values, eps_k, tanh_log_det(u0), alpha)

@@ -43,7 +43,9 @@ METRIC_MEANINGS = {
     "weights are near one-hot, 0.4 on one whose weights are spread; docs/algorithm.md §6)",
     "train/clipped_next": "fraction of the next actions a' on the action box's boundary: the sampler clipped them, "
     "and the exact density is that of the unclipped output "
-    "([algorithm §6b]({alg}#6b-the-exact-log-density-of-a-deterministic-sampler-sampler-ddim-logprob-rule-exact))",
+    "([algorithm §6b]({alg}#6b-the-exact-log-density-of-a-deterministic-sampler-sampler-ddim-logprob-rule-exact)); "
+    "with `--squash tanh`, the actions that tanh rounds to ±1 "
+    "([§6c]({alg}#6c-squashing-by-tanh-squash-tanh))",
     "train/qne_weight_max": "mean over the batch of the largest QNE softmax weight (1/K = uniform, 1 = one "
     "candidate takes all)",
     "temperature/alpha": "temperature α used by this update (fixed unless `--auto-alpha`)",

@@ -70,6 +70,15 @@ class DiffusionOptions:
         GROUP,
         choices=("ddpm", "ddim", "heun"),
     )
+    squash: str = option(
+        "clip",
+        "How actions are held in the box: 'clip' (the paper's: DDPM clips x0, the deterministic samplers their "
+        "output) or 'tanh' (the network models u = atanh(a) and a = tanh(u): the density, QNE's weights and the "
+        "gradient targets take tanh's log-Jacobian, so log pi is that of the action taken; docs/algorithm.md §6c).",
+        GROUP,
+        choices=("clip", "tanh"),
+        structural=True,
+    )
     time_hidden: tuple = option(
         (128, 128), "Hidden sizes of the time-embedding MLP.", GROUP, HIDDEN_SIZES, structural=True
     )

@@ -3,7 +3,8 @@
 The noise network is the factored fast path of ``networks`` (equal to the reference networks, see
 tests); sampling is DDPM with x0 clipping, log pi is the paper's Eq. 7 estimate, the actor target is
 QNE (the paper), QSM or iDEM, and evaluation takes the best of ``eval_candidates`` samples by min
-target Q (docs/algorithm.md).
+target Q (docs/algorithm.md). With ``--squash tanh`` the network models u = atanh(a) and every density and
+target is taken through tanh (docs/algorithm.md §6c).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ class DiffusionPolicy:
         self.cfg, self.opts = cfg, own_options(DiffusionOptions, cfg)  # the shared options, and this policy's own
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.chunk_logprob = self.chunk_qne = self.loop_critics = layout == "blocked"
+        self.squash = self.opts.squash == "tanh"
 
     def init(self, key):
         o = self.opts
@@ -50,10 +52,10 @@ class DiffusionPolicy:
 
     def _deterministic(self, params, obs, key, with_logp: bool):
         """``--sampler ddim`` or ``heun``: (a, exact log pi or None)."""
-        T, shape = self.opts.diffusion_steps, (*obs.shape[:-1], self.act_dim)
+        T, shape, sq = self.opts.diffusion_steps, (*obs.shape[:-1], self.act_dim), self.squash
         if self.opts.sampler == "heun":
-            return dfn.heun_sample(self._eps_level_fn(params, obs), key, shape, T, with_logp=with_logp)[:2]
-        return dfn.ddim_sample(self._eps_fn(params, obs), key, shape, T, with_logp=with_logp)[:2]
+            return dfn.heun_sample(self._eps_level_fn(params, obs), key, shape, T, with_logp, sq)[:2]
+        return dfn.ddim_sample(self._eps_fn(params, obs), key, shape, T, with_logp, sq)[:2]
 
     def sample(self, params, obs, key):
         """a ~ pi(.|s) by DDPM with x0 clipping, or deterministically (``--sampler ddim|heun``); (B, S) -> (B, d)."""
@@ -76,7 +78,12 @@ class DiffusionPolicy:
             return nets.noise_head(params, h_obs + nets.noise_time_features(params, logsnr, d), a_t)
 
         rule = "midpoint" if o.logprob_rule == "exact" else o.logprob_rule
-        return dfn.log_prob(eps_fn, key, a, o.logprob_samples, o.logprob_steps, rule, map_steps=self.chunk_logprob)
+        n, steps, blocked = o.logprob_samples, o.logprob_steps, self.chunk_logprob
+        if self.squash:  # the estimate of log p(u) at u = atanh(a), and tanh's log-Jacobian (docs/algorithm.md §6c)
+            u = dfn.squash_inverse(a, dfn.SCORE_BOUND)
+            logp_u = dfn.log_prob(eps_fn, key, u, n, steps, rule, map_steps=blocked, clip_x0=False)
+            return logp_u - dfn.tanh_log_det(u)
+        return dfn.log_prob(eps_fn, key, a, n, steps, rule, map_steps=blocked)
 
     def sample_logp(self, params, obs, key, logp_key):
         """a ~ pi(.|s) by the sampler and log pi(a|s): by Eq. 7 with ``logp_key``, or with ``--logprob-rule exact``
@@ -102,6 +109,8 @@ class DiffusionPolicy:
         replay actions a_t, with eps* from :meth:`actor_target`; reports the largest QNE weight. ``actor``, the
         noise network before this update, is read by ``--actor-target qne-mix`` alone (its proposal)."""
         k_noise, k_cand, k_sub = keys
+        if self.squash:  # the network models u = atanh(a): QNE noises the replay's u (docs/algorithm.md §6c)
+            act = dfn.squash_inverse(act)
         a_t, ab, _ = dfn.noise_actions(k_noise, act)
         logsnr = dfn.logsnr_from_alpha_bar(ab[..., 0])
         proposal = None
@@ -119,19 +128,26 @@ class DiffusionPolicy:
 
     def actor_target(self, target_params, obs, a_t, ab, alpha, k_cand, k_sub, proposal=None):
         """eps* of the actor loss: QNE (default), QNE with a mixture proposal (``proposal`` = (mean, std) of its
-        second half), QSM or iDEM (docs/algorithm.md §5, §5b)."""
+        second half), QSM or iDEM (docs/algorithm.md §5, §5b). With ``--squash tanh`` a_t is the noised u, the
+        critics see tanh(u) and the target density of u carries tanh's log-Jacobian (docs/algorithm.md §6c)."""
         o = self.opts
         if o.actor_target == "qsm":
 
             def q_at(a):
                 return self.q_reduce(nets.critic_apply(target_params, obs, a), k_sub).sum()
 
+            if self.squash:  # the score of pi*(u): grad_u [Q(tanh u) / alpha + log |det d tanh / du|]
+                g = jax.grad(lambda u: q_at(jnp.tanh(u)) / alpha + dfn.tanh_log_det(u).sum())(a_t)
+                return jax.lax.stop_gradient(dfn.qsm_target(g, ab, 1.0)), {"w_max": jnp.asarray(0.0)}
             g = jax.grad(q_at)(a_t)
             eps_star = dfn.qsm_target(g, ab, alpha)
             if o.clip_target:
                 eps_star = dfn.clip_target_to_box(eps_star, a_t, ab)
             return jax.lax.stop_gradient(eps_star), {"w_max": jnp.asarray(0.0)}
-        if proposal is None:
+        if self.squash:  # candidates u_0^k, held within the replay's range of u
+            eps_k, u0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates, bound=dfn.U_BOUND)
+            a0 = jnp.tanh(u0)
+        elif proposal is None:
             eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates)  # (B, K, d)
         else:
             eps_k, a0, log_corr = dfn.mixture_candidates(k_cand, a_t, ab, *proposal, o.qne_candidates)
@@ -148,6 +164,12 @@ class DiffusionPolicy:
             qk = jax.lax.map(lambda x: q_cand(*x), (hs, a0.reshape(B // bc, bc, K, -1))).reshape(B, K)
         else:
             qk = q_cand(h, a0)
+        if self.squash:
+            eps_star, w = dfn.squashed_qne_target(qk, eps_k, u0, alpha)
+            if o.actor_target == "idem":  # the candidates' scores of pi*(u), as for qsm above
+                gk = jax.grad(lambda u: q_cand(h, jnp.tanh(u)).sum() / alpha + dfn.tanh_log_det(u).sum())(u0)
+                eps_star = dfn.idem_target(gk, w, ab, 1.0)
+            return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
         if proposal is None:
             eps_star, w = dfn.qne_target(qk, eps_k, alpha)
         else:
