@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+from maxentdp.sweep import thread_env  # the flags of `maxentdp sweep --pin` for a one-core slot
 
 
 def _cmd(args, run_dir: Path, seed: int) -> list[str]:
@@ -50,7 +50,7 @@ def side_by_side(args, root: Path) -> float:
     cores = sorted(os.sched_getaffinity(0))
     if len(cores) < 2:
         raise SystemExit("side by side needs two cores; this process may use one")
-    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + ONE_THREAD).strip()}
+    env = {**os.environ, **thread_env(1)}
     t = time.perf_counter()
     procs = [
         subprocess.Popen(

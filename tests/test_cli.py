@@ -140,7 +140,9 @@ def test_every_option_parses_into_its_config_field():
     for o in OPTIONS:
         assert getattr(args, o.name) == values[o.name], o.name
         assert values[o.name] != o.default, o.name
-    validate(Config(**values))  # the values above are valid: no declaration refuses more than it says
+    # the values above are valid: no declaration refuses more than it says (but --squash tanh, a relation tested
+    # below, is refused beside the other values of --actor-target and --clip-target)
+    validate(Config(**{**values, "squash": "clip"}))
 
 
 # --------------------------------------------------------------------------------------------
@@ -302,6 +304,12 @@ RELATION_CASES = [
     (["--video-every", "1", "--eval-episodes", "0"], "video_every", "--video-every=1: videos record evaluation"),
     (["--logprob-rule", "exact"], "logprob_rule", "--logprob-rule='exact': the exact density is a deterministic"),
     (["--actor-norm", "renorm"], "actor_norm", "--actor-norm='renorm': batch renormalisation is built for"),
+    (["--squash", "tanh"], "squash", "--squash='tanh': DDPM clips its x0 estimate to the box"),
+    (
+        ["--squash", "tanh", "--sampler", "ddim", "--actor-target", "qne-mix"],
+        "squash",
+        "--squash='tanh': qne-mix's proposal and --clip-target are built for the box",
+    ),
 ]
 #: Rules that an option given explicitly meets first as an option of another policy (config.check_policy_options):
 #: on the command line they read so; from a file or an experiment's shared options, as RELATIONS says.

@@ -15,6 +15,7 @@ import pytest
 
 from maxentdp import experiments, rundir
 from maxentdp.cli import main
+from maxentdp.config import ConfigError
 from maxentdp.sweep import Status, TrialRecord, failed, group_command, reached_step, summary_table, trial_command
 
 TINY = """
@@ -138,6 +139,62 @@ def test_sweep_bad_input_is_one_paragraph(tmp_path, capsys):
     assert main(["sweep", experiment(tmp_path), "--parallel", "0", "--runs-dir", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "Unknown experiment 'nope'" in err and "--parallel=0" in err and "Traceback" not in err
+
+
+def test_pin_deals_the_cores_into_disjoint_slots_and_refuses_too_few():
+    from maxentdp.sweep import core_slots, thread_env
+
+    assert core_slots(2, {1, 0}) == [(0,), (1,)]
+    assert core_slots(2, {0, 1, 2, 3, 5}) == [(0, 1), (2, 3)]  # the fifth core unused: equal shares
+    assert core_slots(1, {4, 6}) == [(4, 6)]
+    with pytest.raises(ConfigError, match=r"--parallel=3 .* may run on 2 \(0, 1\)\. Lower --parallel to at most 2"):
+        core_slots(3, {0, 1})
+    one, two = thread_env(1)["XLA_FLAGS"], thread_env(2)["XLA_FLAGS"]
+    assert "--xla_cpu_multi_thread_eigen=false" in one and "intra_op_parallelism_threads=1" in one
+    assert "--xla_cpu_multi_thread_eigen=true" in two and "intra_op_parallelism_threads=2" in two
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="CPU affinity is Linux's")
+def test_pinned_trials_run_on_their_own_cores_with_their_thread_flags(tmp_path, monkeypatch):
+    """The local backend's real launch path with --pin: each trial process (here a script standing in for python,
+    which prints what it was given) runs with its slot's affinity and XLA flags, and two trials at once get
+    different slots; the log's header names the cores."""
+    from maxentdp import sweep
+
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        pytest.skip("needs two cores")
+    fake = tmp_path / "python"
+    fake.write_text('#!/bin/sh\nsleep 1\ngrep Cpus_allowed_list /proc/self/status\necho "XLA=$XLA_FLAGS"\n')
+    fake.chmod(0o755)
+    monkeypatch.setattr(sys, "executable", str(fake))
+    backend = sweep.LocalBackend(2, pin=True)
+    logs = [tmp_path / f"t{i}.log" for i in range(2)]
+    for log in logs:
+        backend.submit(["train"], log)
+    done = []
+    while len(done) < 2:
+        done += backend.wait(timeout=30)
+    backend.close()
+    assert [r["exit"] for _, r in done] == [0, 0]
+    seen = []
+    for log in logs:
+        text = log.read_text()
+        (allowed,) = re.findall(r"Cpus_allowed_list:\s*(\S+)", text)
+        header = re.search(r"cores (\S+) ", text).group(1)
+        assert allowed == header and "intra_op_parallelism_threads=1" in text
+        seen.append(allowed)
+    assert sorted(seen) == [str(cores[0]), str(cores[1])]
+
+
+def test_pin_is_refused_for_ray_and_for_more_trials_than_cores(tmp_path, capsys):
+    exp, runs = experiment(tmp_path), tmp_path / "runs"
+    assert main(["sweep", exp, "--runs-dir", str(runs), "--backend", "ray", "--pin"]) == 2
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    assert main(["sweep", exp, "--runs-dir", str(runs), "--pin", "--parallel", str(n + 1)]) == 2
+    err = capsys.readouterr().err
+    assert "Ray places its trials itself" in err and "Traceback" not in err
+    assert not runs.exists() or not any(runs.rglob("*.json"))  # refused before anything is written
 
 
 @pytest.mark.slow  # a local Ray instance and real trial processes, SIGTERM-ed and rerun

@@ -193,6 +193,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sw.add_argument("--parallel", type=int, default=1, help="local backend: trials at once (default 1)")
     sw.add_argument(
+        "--pin",
+        action="store_true",
+        help="local backend (Linux): each trial at once on its own share of the cores, XLA's threads sized to it; "
+        "on 2 cores two pinned trials side by side finished 1.24x sooner than two in a row (docs/reproducing.md)",
+    )
+    sw.add_argument(
         "--address",
         default=None,
         help="ray backend: address of an existing cluster (e.g. auto or ray://head:10001); default: "
@@ -476,6 +482,7 @@ def _sweep(args) -> int:
         vectorize=args.vectorize_seeds,
         heartbeat_s=args.heartbeat,
         skip_recorded=args.skip_recorded,
+        pin=args.pin,
     )
     print(sweep.summary_table(records))
     bad = sweep.failed(records)

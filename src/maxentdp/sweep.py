@@ -25,6 +25,7 @@ import enum
 import json
 import logging
 import os
+import queue
 import signal
 import socket
 import subprocess
@@ -129,6 +130,41 @@ def _parent_death_signal():
     return preexec
 
 
+def core_slots(parallel: int, cores) -> list[tuple[int, ...]]:
+    """``--pin``: the cores of this process's affinity mask dealt into ``parallel`` equal, disjoint slots (the
+    ones left over go unused), one per trial running at once. Raises ConfigError when there are fewer cores than
+    slots."""
+    cores = sorted(cores)
+    if parallel > len(cores):
+        raise ConfigError(
+            f"--pin gives each of the --parallel={parallel} trials its own cores, and this process may run on "
+            f"{len(cores)} ({', '.join(map(str, cores))}). Lower --parallel to at most {len(cores)}, or leave "
+            "--pin out."
+        )
+    n = len(cores) // parallel
+    return [tuple(cores[i * n : (i + 1) * n]) for i in range(parallel)]
+
+
+def thread_env(n_cores: int) -> dict:
+    """The environment of a trial pinned to ``n_cores`` cores: XLA's CPU thread pool sized to them (one core: no
+    Eigen thread pool at all), added to any ``XLA_FLAGS`` already set."""
+    flags = f"--xla_cpu_multi_thread_eigen={'false' if n_cores == 1 else 'true'} intra_op_parallelism_threads={n_cores}"
+    return {"XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
+
+
+def _pinned(preexec, cores):
+    """``preexec`` (or nothing), then the child's CPU affinity set to ``cores`` (None: unchanged)."""
+    if cores is None:
+        return preexec
+
+    def f():
+        if preexec is not None:
+            preexec()
+        os.sched_setaffinity(0, cores)
+
+    return f
+
+
 def run_trial_process(
     args: list[str],
     log_path: str,
@@ -136,13 +172,17 @@ def run_trial_process(
     stop_file: str | None = None,
     where: str = "",
     env: dict | None = None,
+    cores: tuple[int, ...] | None = None,
 ) -> int:
     """Run ``python -m maxentdp ARGS`` (this machine's python), output appended to ``log_path``; exit status.
 
     The trial is stopped cleanly (SIGTERM: it checkpoints) when this process is cancelled or, checked every
     second, when ``stop_file`` exists, and (Linux) when this process dies. ``where`` (e.g. the Ray node) goes
-    into the log's header line; ``env``: variables added to this process's environment."""
+    into the log's header line; ``env``: variables added to this process's environment; ``cores``: the CPU
+    affinity the trial runs with (Linux; ``--pin``)."""
     cmd = [sys.executable, "-m", "maxentdp", *args]
+    if cores is not None:
+        where = f"{where} cores {','.join(map(str, cores))}".strip()
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')}{f' {where}' if where else ''} {' '.join(cmd)}\n")
@@ -152,7 +192,7 @@ def run_trial_process(
             stdout=log,
             stderr=subprocess.STDOUT,
             env={**os.environ, **env} if env else None,
-            preexec_fn=_parent_death_signal(),
+            preexec_fn=_pinned(_parent_death_signal(), cores),
         )
         if procs is not None:
             procs.add(proc)
@@ -272,15 +312,32 @@ def _probe_storage(exp_dir: str, token: str) -> dict:
 
 
 class LocalBackend:
-    def __init__(self, parallel: int):
+    """Trials as processes of this machine, ``parallel`` at a time; with ``pin`` each runs on its own slot of
+    :func:`core_slots` with XLA's threads sized to it (:func:`thread_env`)."""
+
+    def __init__(self, parallel: int, pin: bool = False):
         self.pool = cf.ThreadPoolExecutor(max_workers=parallel)
         self.capacity = parallel
         self.futures = {}
         self.procs = set()
         self.host = socket.gethostname()
+        self.slots = None
+        if pin:
+            self.slots = queue.SimpleQueue()
+            for slot in core_slots(parallel, os.sched_getaffinity(0)):
+                self.slots.put(slot)
+
+    def _run(self, args: list[str], log: str) -> int:
+        if self.slots is None:
+            return run_trial_process(args, log, self.procs)
+        slot = self.slots.get()  # one is free: at most `parallel` trials run, and each gives its slot back
+        try:
+            return run_trial_process(args, log, self.procs, env=thread_env(len(slot)), cores=slot)
+        finally:
+            self.slots.put(slot)
 
     def submit(self, args: list[str], log: Path):
-        fut = self.pool.submit(run_trial_process, args, str(log), self.procs)
+        fut = self.pool.submit(self._run, args, str(log))
         self.futures[fut] = args
         return fut
 
@@ -716,6 +773,7 @@ def run_sweep(
     heartbeat_s: float = 600.0,
     skip_recorded=(),
     resources=None,
+    pin: bool = False,
 ) -> dict[str, TrialRecord]:
     """Run every unfinished trial; returns {trial key: record}. Records are also kept in sweep.json.
 
@@ -735,6 +793,10 @@ def run_sweep(
 
     ``address`` (Ray): an existing cluster, whose nodes must all see ``runs_dir`` (checked on start);
     ``resources``: custom Ray resources each trial reserves (a dict, or its JSON text).
+
+    ``pin`` (local backend, Linux): each of the ``parallel`` trials at once runs on its own share of the cores,
+    XLA's CPU threads sized to it (:class:`LocalBackend`). A pinned trial's numbers are those of its threading:
+    resume it pinned the same way to continue it bit for bit (docs/reliability.md).
     """
     if parallel < 1 or retries < 0 or cpus < 0 or gpus < 0 or not heartbeat_s > 0:
         raise ConfigError(
@@ -743,6 +805,15 @@ def run_sweep(
             "--heartbeat > 0 and non-negative others."
         )
     resources = check_resources(resources)
+    if pin and backend != "local":
+        raise ConfigError(
+            "--pin deals this machine's cores to the local backend's trials; Ray places its trials itself "
+            "(--cpus-per-trial). Leave --pin out, or use --backend local."
+        )
+    if pin and not hasattr(os, "sched_setaffinity"):
+        raise ConfigError("--pin needs Linux (os.sched_setaffinity), which this machine is not. Leave --pin out.")
+    if pin:
+        core_slots(parallel, os.sched_getaffinity(0))  # fewer cores than trials: refused before anything is written
     recorded = recorded_runs(skip_recorded)  # a bad file is refused before anything is written
     exp_dir = rundir.experiment_dir(runs_dir, exp.name)
     exp_dir.mkdir(parents=True, exist_ok=True)
@@ -780,11 +851,12 @@ def run_sweep(
         print(
             f"sweep {exp.name}: {len(exp.trials)} trials, {len(exp.trials) - len(todo)} already done, "
             f"{len(todo)} to run ({backend}{f', {parallel} at a time' if backend == 'local' else ''}"
+            f"{', each pinned to its own cores' if pin else ''}"
             f"{', seeds vectorised' if vectorize else ''}); logs in {exp_dir / rundir.LOGS_DIR}",
             file=sys.stderr,
         )
     if todo:
-        sched.run(LocalBackend(parallel) if backend == "local" else RayBackend(address, cpus, gpus, resources))
+        sched.run(LocalBackend(parallel, pin) if backend == "local" else RayBackend(address, cpus, gpus, resources))
     return sched.records
 
 
