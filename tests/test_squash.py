@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -11,6 +12,7 @@ import pytest
 
 from conftest import TINY_NETS
 from maxentdp import diffusion as dfn
+from maxentdp import networks as nets
 from maxentdp.config import ConfigError, make_config, validate
 from maxentdp.learner import Learner
 
@@ -149,3 +151,27 @@ def test_the_learner_trains_on_u_and_scores_what_it_samples():
     assert bool(m["ok"]) and float(m["train/actor_loss"]) > 0 and math.isfinite(float(m["train/logp_next"]))
     moved = jax.tree_util.tree_map(lambda x, y: float(jnp.max(jnp.abs(x - y))), st1.actor, before)
     assert max(jax.tree_util.tree_leaves(moved)) > 0
+
+
+def test_the_squashed_score_targets_are_the_chain_rule_and_tanh_s_pull_toward_zero():
+    """qsm with --squash tanh: eps* = -sqrt(1-ab) grad_u log pi*(u_t) with grad_u log pi*(u) = (1 - a^2) grad_a Q(a)
+    / alpha - 2a at a = tanh(u) (docs/algorithm.md §6c), against grad_a Q of the same critics taken separately."""
+    cfg = make_config(
+        "paper", **{**TINY_NETS, "env": "Pendulum-v1", "qne_candidates": 8}, sampler="ddim", squash="tanh"
+    )
+    alpha = 0.3
+    agent = Learner(dataclasses.replace(cfg, actor_target="qsm"), 3, 2)
+    st = agent.init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (6, 3))
+    u_t = 1.5 * jax.random.normal(jax.random.PRNGKey(2), (6, 2))
+    ab = jnp.full((6, 1), 0.6)
+    k = jax.random.PRNGKey(3)
+    eps, _ = agent.policy.actor_target(st.critic_target, obs, u_t, ab, alpha, k, k)
+    a = jnp.tanh(u_t)
+
+    def q(a):  # the min over both critics (the policy's ensemble rule with --critic-subset 2 of 2)
+        return jnp.min(nets.critic_apply(st.critic_target, obs, a), axis=0).sum()
+
+    score = (1 - a**2) * jax.grad(q)(a) / alpha - 2 * a
+    assert float(jnp.abs(2 * a).max()) > 0.5  # the pull toward zero is a visible part of the target here
+    np.testing.assert_allclose(np.asarray(eps), np.asarray(-jnp.sqrt(1 - ab) * score), rtol=1e-4, atol=1e-5)
