@@ -141,7 +141,7 @@ def test_every_option_parses_into_its_config_field():
         assert getattr(args, o.name) == values[o.name], o.name
         assert values[o.name] != o.default, o.name
     # the values above are valid: no declaration refuses more than it says (but --squash tanh, a relation tested
-    # below, is refused beside the other values of --actor-target and --clip-target)
+    # below, is refused beside the other value of --actor-target, qne-mix)
     validate(Config(**{**values, "squash": "clip"}))
 
 
@@ -308,7 +308,7 @@ RELATION_CASES = [
     (
         ["--squash", "tanh", "--sampler", "ddim", "--actor-target", "qne-mix"],
         "squash",
-        "--squash='tanh': qne-mix's proposal and --clip-target are built for the box",
+        "--squash='tanh': qne-mix's proposal is built for the box",
     ),
 ]
 #: Rules that an option given explicitly meets first as an option of another policy (config.check_policy_options):

@@ -107,14 +107,14 @@ def test_squashed_qne_is_the_posterior_noise_of_the_boltzmann_policy_pulled_back
     np.testing.assert_allclose(np.asarray(w.sum(-1)), 1.0, rtol=1e-5)
 
 
-def test_squash_needs_a_deterministic_sampler_and_the_box_free_targets():
+def test_squash_needs_a_deterministic_sampler_and_a_target_other_than_qne_mix():
     with pytest.raises(ConfigError, match="squash"):
         validate(make_config("lite", squash="tanh"))
-    for bad in (dict(actor_target="qne-mix"), dict(clip_target=True)):
-        with pytest.raises(ConfigError, match="squash"):
-            validate(make_config("lite", squash="tanh", sampler="ddim", **bad))
+    with pytest.raises(ConfigError, match="squash"):
+        validate(make_config("lite", squash="tanh", sampler="ddim", actor_target="qne-mix"))
     for ok in ("qne", "qsm", "idem"):
         validate(make_config("lite", squash="tanh", sampler="ddim", logprob_rule="exact", actor_target=ok))
+        validate(make_config("lite", squash="tanh", sampler="ddim", actor_target=ok, clip_target=True))
     validate(make_config("lite", squash="tanh", sampler="heun"))
 
 
@@ -175,3 +175,35 @@ def test_the_squashed_score_targets_are_the_chain_rule_and_tanh_s_pull_toward_ze
     score = (1 - a**2) * jax.grad(q)(a) / alpha - 2 * a
     assert float(jnp.abs(2 * a).max()) > 0.5  # the pull toward zero is a visible part of the target here
     np.testing.assert_allclose(np.asarray(eps), np.asarray(-jnp.sqrt(1 - ab) * score), rtol=1e-4, atol=1e-5)
+
+
+def test_clip_target_holds_the_posterior_mean_of_u_in_the_candidates_range():
+    """--clip-target with --squash tanh: the implied E[u_0|u_t] = (u_t - sqrt(1-ab) eps*) / sqrt(ab) is clipped to
+    +-U_BOUND (3.80): a mean inside is kept, one outside lands on the bound; through the policy, idem's target at the
+    noisiest levels (its eps* scaled by sqrt(1-ab)/sqrt(ab) ~ 100) then implies a mean within the range."""
+    ab = jnp.array([[0.5], [0.5], [1e-4]])
+    u_t = jnp.array([[0.3], [0.3], [0.8]])
+    eps = jnp.array([[0.1], [-9.0], [-300.0]])
+    out = dfn.clip_target_to_box(eps, u_t, ab, dfn.U_BOUND)
+    mean = (u_t - jnp.sqrt(1 - ab) * out) / jnp.sqrt(ab)
+    assert float(out[0, 0]) == pytest.approx(0.1, abs=1e-6)
+    assert float(mean[1, 0]) == pytest.approx(dfn.U_BOUND, rel=1e-5)
+    assert float(mean[2, 0]) == pytest.approx(dfn.U_BOUND, rel=1e-4)
+    cfg = make_config(
+        "paper",
+        **{**TINY_NETS, "env": "Pendulum-v1", "qne_candidates": 8},
+        sampler="ddim",
+        squash="tanh",
+        actor_target="idem",
+    )
+    obs = jax.random.normal(jax.random.PRNGKey(1), (64, 3))
+    u_t = jax.random.normal(jax.random.PRNGKey(2), (64, 2))
+    ab = jnp.full((64, 1), 1e-4)
+    k = jax.random.PRNGKey(3)
+    means = {}
+    for clip in (False, True):
+        agent = Learner(dataclasses.replace(cfg, clip_target=clip), 3, 2)
+        st = agent.init(jax.random.PRNGKey(0))
+        eps, _ = agent.policy.actor_target(st.critic_target, obs, u_t, ab, 0.05, k, k)
+        means[clip] = float(jnp.abs((u_t - jnp.sqrt(1 - ab) * eps) / jnp.sqrt(ab)).max())
+    assert means[False] > 2 * dfn.U_BOUND and means[True] <= dfn.U_BOUND * (1 + 1e-4)

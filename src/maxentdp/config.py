@@ -496,11 +496,10 @@ RELATIONS = (
     ),
     Relation(
         "squash",
-        "'tanh' not with --actor-target qne-mix or --clip-target",
-        lambda c: c.squash == "tanh" and (c.actor_target == "qne-mix" or c.clip_target),
-        "qne-mix's proposal and --clip-target are built for the box, not for u = atanh(a) "
-        "(--actor-target is {actor_target}, --clip-target is {clip_target})",
-        "Use --actor-target qne, qsm or idem without --clip-target, or leave --squash out.",
+        "'tanh' not with --actor-target qne-mix",
+        lambda c: c.squash == "tanh" and c.actor_target == "qne-mix",
+        "qne-mix's proposal is built for the box, not for u = atanh(a)",
+        "Use --actor-target qne, qsm or idem, or leave --squash out.",
     ),
     Relation(
         "actor_norm",

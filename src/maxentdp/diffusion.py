@@ -351,14 +351,15 @@ def mixture_proposal(tweedie_mean, tweedie_var, ab, width: float, min_std: float
     return tweedie_mean, width * jnp.sqrt(var)
 
 
-def clip_target_to_box(eps_star, a_t, ab):
+def clip_target_to_box(eps_star, a_t, ab, bound: float = 1.0):
     """eps* whose implied posterior mean E[a_0 | a_t] = (a_t - sqrt(1-ab) eps*) / sqrt(ab) (Tweedie) is held in the
     action box [-1, 1]^d, where every policy's actions lie, so its true posterior mean does too: the mean is
     clipped and eps* recomputed from it, ``(a_t - sqrt(ab) clip(mean)) / sqrt(1-ab)`` (the x0 clipping of the DDPM
     sampler, docs/algorithm.md §3, applied to the target). A target already inside is unchanged; QNE's always is
-    (a convex combination of candidates in the box). (..., d) -> (..., d)."""
+    (a convex combination of candidates in the box). ``bound``: the box [-bound, bound]^d (with ``--squash tanh``
+    the candidates' range of u, :data:`U_BOUND`). (..., d) -> (..., d)."""
     mean = (a_t - jnp.sqrt(1 - ab) * eps_star) / jnp.sqrt(ab)
-    return (a_t - jnp.sqrt(ab) * jnp.clip(mean, -1.0, 1.0)) / jnp.sqrt(1 - ab)
+    return (a_t - jnp.sqrt(ab) * jnp.clip(mean, -bound, bound)) / jnp.sqrt(1 - ab)
 
 
 def qsm_target(grad_q_at, ab, alpha):

@@ -41,7 +41,8 @@ class DiffusionOptions:
     clip_target: bool = option(
         False,
         "Hold the actor target's implied posterior mean E[a_0|a_t] in the action box (eps* recomputed from the "
-        "clipped mean; docs/algorithm.md §5): bounds the gradient targets qsm and idem, and changes nothing for qne.",
+        "clipped mean; docs/algorithm.md §5): bounds the gradient targets qsm and idem, and changes nothing for qne. "
+        "With --squash tanh: E[u_0|u_t] held in the candidates' range |u| <= atanh(0.999) (docs/algorithm.md §6c).",
         GROUP,
         structural=True,
     )

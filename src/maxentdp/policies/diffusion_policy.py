@@ -138,11 +138,11 @@ class DiffusionPolicy:
 
             if self.squash:  # the score of pi*(u): grad_u [Q(tanh u) / alpha + log |det d tanh / du|]
                 g = jax.grad(lambda u: q_at(jnp.tanh(u)) / alpha + dfn.tanh_log_det(u).sum())(a_t)
-                return jax.lax.stop_gradient(dfn.qsm_target(g, ab, 1.0)), {"w_max": jnp.asarray(0.0)}
-            g = jax.grad(q_at)(a_t)
-            eps_star = dfn.qsm_target(g, ab, alpha)
+                eps_star = dfn.qsm_target(g, ab, 1.0)
+            else:
+                eps_star = dfn.qsm_target(jax.grad(q_at)(a_t), ab, alpha)
             if o.clip_target:
-                eps_star = dfn.clip_target_to_box(eps_star, a_t, ab)
+                eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, dfn.U_BOUND if self.squash else 1.0)
             return jax.lax.stop_gradient(eps_star), {"w_max": jnp.asarray(0.0)}
         if self.squash:  # candidates u_0^k, held within the replay's range of u
             eps_k, u0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates, bound=dfn.U_BOUND)
@@ -169,6 +169,8 @@ class DiffusionPolicy:
             if o.actor_target == "idem":  # the candidates' scores of pi*(u), as for qsm above
                 gk = jax.grad(lambda u: q_cand(h, jnp.tanh(u)).sum() / alpha + dfn.tanh_log_det(u).sum())(u0)
                 eps_star = dfn.idem_target(gk, w, ab, 1.0)
+            if o.clip_target:  # the posterior mean of u held in the candidates' range
+                eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, dfn.U_BOUND)
             return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
         if proposal is None:
             eps_star, w = dfn.qne_target(qk, eps_k, alpha)
