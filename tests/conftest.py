@@ -70,6 +70,20 @@ TINY_NETS = dict(
 )
 
 
+def tiny_pendulum_learner(**options):
+    """The setup of the one-update tests: a Learner of the paper preset with TINY_NETS on Pendulum-v1 (batch 8, T = 4)
+    and ``options``, its initial state, 8 random observations and a key."""
+    import jax
+
+    from maxentdp.config import make_config
+    from maxentdp.learner import Learner
+
+    over = {**TINY_NETS, "env": "Pendulum-v1", "batch_size": 8, "diffusion_steps": 4}
+    agent = Learner(make_config("paper", **{**over, **options}), 3, 1)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8, 3))
+    return agent, agent.init(jax.random.PRNGKey(0)), obs, jax.random.PRNGKey(2)
+
+
 def for_sac(options: dict) -> dict:
     """``options`` without those the diffusion policy alone reads: ``--algo sac`` refuses them when given."""
     from maxentdp.policies.diffusion_options import DiffusionOptions

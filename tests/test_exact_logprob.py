@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import TINY_NETS
+from conftest import TINY_NETS, tiny_pendulum_learner
 from maxentdp import diffusion as dfn
 from maxentdp import rng
 from maxentdp.config import ConfigError, make_config, validate
@@ -159,16 +159,7 @@ def test_exact_rule_needs_a_deterministic_sampler():
 @pytest.mark.slow  # ~27 s on 2 cores: beyond the fast tier's budget
 @pytest.mark.parametrize("sampler", ["ddim", "heun"])
 def test_learner_trains_with_the_exact_rule_and_samples_what_it_scores(sampler):
-    cfg = make_config(
-        "paper",
-        **{**TINY_NETS, "env": "Pendulum-v1", "batch_size": 8, "diffusion_steps": 4},
-        sampler=sampler,
-        logprob_rule="exact",
-    )
-    agent = Learner(cfg, 3, 1)
-    st = agent.init(jax.random.PRNGKey(0))
-    obs = jax.random.normal(jax.random.PRNGKey(1), (8, 3))
-    k = jax.random.PRNGKey(2)
+    agent, st, obs, k = tiny_pendulum_learner(sampler=sampler, logprob_rule="exact")
     a, logp = agent.policy.sample_logp(st.actor, obs, k, k)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(agent.policy.sample(st.actor, obs, k)))
     assert logp.shape == (8,) and bool(jnp.all(jnp.isfinite(logp)))

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import TINY_NETS
+from conftest import TINY_NETS, tiny_pendulum_learner
 from maxentdp import diffusion as dfn
 from maxentdp import networks as nets
 from maxentdp.config import ConfigError, make_config, validate
@@ -123,18 +123,7 @@ def test_the_learner_trains_on_u_and_scores_what_it_samples():
     one program): finite with replay actions on the box's edges, and sampled actions with a finite density, and
     Eq. 7 of given actions (the midpoint rule in u) finite. (An untrained network sends u far out, x_T / sqrt(ab_T)
     ~ 100, which tanh rounds to +-1 in float32: the density is then that of a point near the corner, very large.)"""
-    cfg = make_config(
-        "paper",
-        **{**TINY_NETS, "env": "Pendulum-v1", "batch_size": 8, "diffusion_steps": 4, "qne_candidates": 8},
-        sampler="ddim",
-        logprob_rule="exact",
-        squash="tanh",
-        actor_target="idem",
-    )
-    agent = Learner(cfg, 3, 1)
-    st = agent.init(jax.random.PRNGKey(0))
-    obs = jax.random.normal(jax.random.PRNGKey(1), (8, 3))
-    k = jax.random.PRNGKey(2)
+    agent, st, obs, k = tiny_pendulum_learner(sampler="ddim", logprob_rule="exact", squash="tanh", actor_target="idem")
     a, logp = agent.policy.sample_logp(st.actor, obs, k, k)
     assert bool(jnp.all(jnp.abs(a) <= 1.0)) and bool(jnp.all(jnp.isfinite(logp)))
     given = agent.policy.log_prob(st.actor, obs, a, k)
