@@ -40,7 +40,9 @@ METRIC_MEANINGS = {
     "0 when neither the entropy backup nor autotuning needs it",
     "train/entropy": "`−train/logp_next`: the policy-entropy estimate on replayed next states (for a diffusion "
     "policy it overstates the entropy of the sampled actions: by 1–4 nats on trained MuJoCo policies whose QNE "
-    "weights are near one-hot, 0.4 on one whose weights are spread; docs/algorithm.md §6)",
+    "weights are near one-hot, 0.4 on one whose weights are spread; docs/algorithm.md §6); with `--logprob-rule "
+    "exact` the sampler's own density, exact for the unclipped output, and with `--squash tanh` for the action "
+    "taken (§6b, §6c)",
     "train/clipped_next": "fraction of the next actions a' on the action box's boundary: the sampler clipped them, "
     "and the exact density is that of the unclipped output "
     "([algorithm §6b]({alg}#6b-the-exact-log-density-of-a-deterministic-sampler-sampler-ddim-logprob-rule-exact)); "
