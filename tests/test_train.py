@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 from importlib.metadata import version
 
 import jax
@@ -54,6 +55,7 @@ def test_run_dir_contents_and_metrics(tmp_path):
     # what decides the numbers besides the seed: the installed versions and the machine
     assert info["packages"]["jax"] == version("jax") and info["packages"]["mujoco"] == version("mujoco")
     assert info["machine"]["cpu"] and info["machine"]["jax_backend"] == jax.default_backend()
+    assert info["machine"]["xla_flags"] == os.environ.get("XLA_FLAGS", "")
     rows = list(csv.DictReader(open(rd / "metrics.csv")))
     steps = [int(r["step"]) for r in rows]
     assert steps == sorted(steps)

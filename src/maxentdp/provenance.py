@@ -66,6 +66,9 @@ def machine() -> dict:
         "platform": platform.platform(),
         "cpu": cpu_model(),
         "cpu_count": _cpu_count(),
+        # XLA's thread pools set the order of its reductions, so a seed reproduces a run only with the same flags
+        # (`maxentdp sweep --pin` sets them; docs/reliability.md)
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "jax_backend": jax.default_backend(),
         "devices": sorted({d.device_kind for d in devices}),
         "device_count": len(devices),
