@@ -193,7 +193,9 @@ def test_pin_is_refused_for_ray_and_for_more_trials_than_cores(tmp_path, capsys)
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
     assert main(["sweep", exp, "--runs-dir", str(runs), "--pin", "--parallel", str(n + 1)]) == 2
     err = capsys.readouterr().err
-    assert "Ray places its trials itself" in err and "Traceback" not in err
+    too_many = f"Lower --parallel to at most {n}" if hasattr(os, "sched_setaffinity") else "--pin needs Linux"
+    assert "Ray places its trials itself" in err and too_many in err
+    assert "Traceback" not in err
     assert not runs.exists() or not any(runs.rglob("*.json"))  # refused before anything is written
 
 
