@@ -269,10 +269,7 @@ class Fidelity:
                 return nets.noise_head(actor, h_obs + nets.noise_time_features(actor, logsnr, d), a_t)
 
             with nets.matmul_precision("float32"):
-                if squash:  # the estimate in u = atanh(a) and tanh's log-Jacobian (docs/algorithm.md §6c)
-                    u = dfn.squash_inverse(a, dfn.SCORE_BOUND)
-                    return dfn.log_prob(eps_fn, key, u, N, T, rule, True, clip_x0=False) - dfn.tanh_log_det(u)
-                return dfn.log_prob(eps_fn, key, a, N, T, rule, map_steps=True)
+                return dfn.log_prob(eps_fn, key, a, N, T, rule, map_steps=True, squash=squash)
 
         return jax.jit(f)
 

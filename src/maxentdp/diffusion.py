@@ -199,7 +199,7 @@ def clipped_eps(a_t, eps_hat, ab):
     return (a_t - jnp.sqrt(ab) * x0) / jnp.sqrt(1 - ab)
 
 
-def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: bool = False, clip_x0: bool = True):
+def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: bool = False, squash: bool = False):
     """Estimate log pi(a|s) by MaxEntDP's estimate (Dong et al. 2025; docs/algorithm.md §6).
 
     ``a`` is ``(..., d)``. The estimate is a sum over the T grid steps of ``logprob_grid``; step i
@@ -207,9 +207,18 @@ def log_prob(eps_fn, key, a, N: int, T: int, rule: str = "paper", map_steps: boo
     ``eps_fn(a_t, logsnr)`` with that step's noisy actions ``a_t`` ``(..., N, d)`` and its log-SNR (a
     scalar). The steps run as one batch (``vmap``) or, with ``map_steps``, one after the other
     (``lax.map``: each step's activations stay in cache and no (..., T, N, d) array is ever made);
-    the two give the same numbers. ``clip_x0=False`` uses the network's noise as it is, without the x0 clipping to
-    [-1, 1] (for a model of the unbounded u of ``--squash tanh``, docs/algorithm.md §6c). Returns ``(...)``.
+    the two give the same numbers. ``squash=True`` (a model of u = atanh(a), ``--squash tanh``): the estimate of
+    log p(u) at u = atanh(a), with the network's noise as it is (no x0 clipping to [-1, 1]), minus tanh's
+    log-Jacobian (docs/algorithm.md §6c). Returns ``(...)``.
     """
+    if squash:
+        u = squash_inverse(a, SCORE_BOUND)
+        return _log_prob_estimate(eps_fn, key, u, N, T, rule, map_steps, clip_x0=False) - tanh_log_det(u)
+    return _log_prob_estimate(eps_fn, key, a, N, T, rule, map_steps, clip_x0=True)
+
+
+def _log_prob_estimate(eps_fn, key, a, N: int, T: int, rule: str, map_steps: bool, clip_x0: bool):
+    """:func:`log_prob`'s sum, with the x0 clipping of the noise predictions or without."""
     d = a.shape[-1]
     ab, w = logprob_grid(T, rule)
 

@@ -29,6 +29,7 @@ class DiffusionPolicy:
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.chunk_logprob = self.chunk_qne = self.loop_critics = layout == "blocked"
         self.squash = self.opts.squash == "tanh"
+        self.box = dfn.U_BOUND if self.squash else 1.0  # where the model's x_0 lies: the action box, or u's range
 
     def init(self, key):
         o = self.opts
@@ -78,12 +79,8 @@ class DiffusionPolicy:
             return nets.noise_head(params, h_obs + nets.noise_time_features(params, logsnr, d), a_t)
 
         rule = "midpoint" if o.logprob_rule == "exact" else o.logprob_rule
-        n, steps, blocked = o.logprob_samples, o.logprob_steps, self.chunk_logprob
-        if self.squash:  # the estimate of log p(u) at u = atanh(a), and tanh's log-Jacobian (docs/algorithm.md §6c)
-            u = dfn.squash_inverse(a, dfn.SCORE_BOUND)
-            logp_u = dfn.log_prob(eps_fn, key, u, n, steps, rule, map_steps=blocked, clip_x0=False)
-            return logp_u - dfn.tanh_log_det(u)
-        return dfn.log_prob(eps_fn, key, a, n, steps, rule, map_steps=blocked)
+        n, steps = o.logprob_samples, o.logprob_steps
+        return dfn.log_prob(eps_fn, key, a, n, steps, rule, map_steps=self.chunk_logprob, squash=self.squash)
 
     def sample_logp(self, params, obs, key, logp_key):
         """a ~ pi(.|s) by the sampler and log pi(a|s): by Eq. 7 with ``logp_key``, or with ``--logprob-rule exact``
@@ -136,21 +133,20 @@ class DiffusionPolicy:
             def q_at(a):
                 return self.q_reduce(nets.critic_apply(target_params, obs, a), k_sub).sum()
 
-            if self.squash:  # the score of pi*(u): grad_u [Q(tanh u) / alpha + log |det d tanh / du|]
-                g = jax.grad(lambda u: q_at(jnp.tanh(u)) / alpha + dfn.tanh_log_det(u).sum())(a_t)
-                eps_star = dfn.qsm_target(g, ab, 1.0)
-            else:
-                eps_star = dfn.qsm_target(jax.grad(q_at)(a_t), ab, alpha)
+            g, temperature = self._score(q_at, a_t, alpha)
+            eps_star = dfn.qsm_target(g, ab, temperature)
             if o.clip_target:
-                eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, dfn.U_BOUND if self.squash else 1.0)
+                eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, self.box)
             return jax.lax.stop_gradient(eps_star), {"w_max": jnp.asarray(0.0)}
         if self.squash:  # candidates u_0^k, held within the replay's range of u
-            eps_k, u0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates, bound=dfn.U_BOUND)
-            a0 = jnp.tanh(u0)
+            eps_k, x0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates, bound=self.box)
+            a0 = jnp.tanh(x0)
         elif proposal is None:
             eps_k, a0 = dfn.qne_candidates(k_cand, a_t, ab, o.qne_candidates)  # (B, K, d)
+            x0 = a0
         else:
             eps_k, a0, log_corr = dfn.mixture_candidates(k_cand, a_t, ab, *proposal, o.qne_candidates)
+            x0 = a0
         h = nets.critic_obs_features(target_params, obs)[:, :, None, :]  # (E, B, 1, H)
 
         def q_cand(h, a):
@@ -165,23 +161,25 @@ class DiffusionPolicy:
         else:
             qk = q_cand(h, a0)
         if self.squash:
-            eps_star, w = dfn.squashed_qne_target(qk, eps_k, u0, alpha)
-            if o.actor_target == "idem":  # the candidates' scores of pi*(u), as for qsm above
-                gk = jax.grad(lambda u: q_cand(h, jnp.tanh(u)).sum() / alpha + dfn.tanh_log_det(u).sum())(u0)
-                eps_star = dfn.idem_target(gk, w, ab, 1.0)
-            if o.clip_target:  # the posterior mean of u held in the candidates' range
-                eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, dfn.U_BOUND)
-            return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
-        if proposal is None:
+            eps_star, w = dfn.squashed_qne_target(qk, eps_k, x0, alpha)
+        elif proposal is None:
             eps_star, w = dfn.qne_target(qk, eps_k, alpha)
         else:
             eps_star, w = dfn.mixture_qne_target(qk, eps_k, log_corr, alpha)
-        if o.actor_target == "idem":
-            gk = jax.grad(lambda a: q_cand(h, a).sum())(a0)
-            eps_star = dfn.idem_target(gk, w, ab, alpha)
-        if o.clip_target:
-            eps_star = dfn.clip_target_to_box(eps_star, a_t, ab)
+        if o.actor_target == "idem":  # the candidates' scores (in u with --squash tanh)
+            gk, temperature = self._score(lambda a: q_cand(h, a).sum(), x0, alpha)
+            eps_star = dfn.idem_target(gk, w, ab, temperature)
+        if o.clip_target:  # the implied posterior mean held in the box (with --squash tanh: the candidates' range)
+            eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, self.box)
         return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
+
+    def _score(self, q_sum, x, alpha):
+        """The gradient the targets qsm and idem scale, and the temperature they divide it by: grad_a Q(s, a) and
+        alpha; with ``--squash tanh`` the whole score of pi*(u), grad_u [Q(s, tanh u) / alpha + log |det d tanh /
+        du|] (docs/algorithm.md §6c), and 1. ``q_sum(a)``: the summed Q of actions a."""
+        if self.squash:
+            return jax.grad(lambda u: q_sum(jnp.tanh(u)) / alpha + dfn.tanh_log_det(u).sum())(x), 1.0
+        return jax.grad(q_sum)(x), alpha
 
     def eval_action(self, params, critic_target, obs, key):
         """Best of ``eval_candidates`` samples by min target Q (1: a plain sample). obs (S,) -> (d,)."""
