@@ -173,7 +173,7 @@ LONGEST_S = {
     "tests/test_agent.py::test_seeds_mapped_one_after_the_other_equal_the_vmapped_seeds": 98,
     "tests/test_sweep.py::test_vectorized_seeds_sweep_and_group_resume": 69,
     "tests/test_reliability.py::test_killed_or_stopped_run_resumes_to_the_uninterrupted_result": 60,
-    "tests/test_train.py::test_each_extension_logs_checkpoints_and_resumes": 60,
+    "tests/test_train.py::test_the_extensions_log_checkpoint_and_resume": 30,
     "tests/test_cli.py::test_train_resume_extend_and_eval": 57,
     # measured in the fast tier on 2026-12-20 (2-core VM), before they moved to the slow tier
     "tests/test_train.py::test_resume_continues_exactly": 30,

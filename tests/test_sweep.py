@@ -200,6 +200,7 @@ def test_pin_is_refused_for_ray_and_for_more_trials_than_cores(tmp_path, capsys)
 
 
 @pytest.mark.slow  # a local Ray instance and real trial processes, SIGTERM-ed and rerun
+@pytest.mark.cluster  # run alone: beside the slow tier its two trials share a core (251 s against 90 s alone)
 def test_ray_sweep_stopped_midway_resumes(tmp_path):
     pytest.importorskip("ray")
     # Long enough trials (3000 tiny steps) that the stop lands midway: at 1000 steps one trial once finished

@@ -106,25 +106,28 @@ def tb_tags(run_dir):
     return {v.tag for ev in tb_events(run_dir) for v in ev.summary.value}
 
 
-VARIANTS = {
-    "auto-alpha": (
-        {"auto_alpha": True},
-        ["temperature/alpha", "temperature/alpha_loss", "temperature/alpha_ratio", "train/entropy"],
-    ),
-    "rnd": ({"rnd": True}, ["explore/rnd_bonus", "explore/rnd_bonus_raw", "explore/rnd_loss"]),
-    "ucb": ({"critics": 5, "ucb_coef": 0.1}, ["explore/ucb_bonus", "explore/q_std"]),
-    "all-three": (
-        {"auto_alpha": True, "rnd": True, "critics": 5, "ucb_coef": 0.1},
-        ["temperature/alpha_loss", "explore/rnd_bonus", "explore/ucb_bonus", "explore/q_std"],
-    ),
-}
+#: The extensions' metrics: each must be logged (metrics.csv and TensorBoard) when its option is on. The one-update
+#: tests of each extension alone are in the fast tier (tests/test_agent.py); here all three run together, once.
+EXTENSIONS = (
+    {"auto_alpha": True, "rnd": True, "critics": 5, "ucb_coef": 0.1},
+    [
+        "temperature/alpha",
+        "temperature/alpha_loss",
+        "temperature/alpha_ratio",
+        "train/entropy",
+        "explore/rnd_bonus",
+        "explore/rnd_bonus_raw",
+        "explore/rnd_loss",
+        "explore/ucb_bonus",
+        "explore/q_std",
+    ],
+)
 
 
-@pytest.mark.slow  # ~160 s on 2 cores: beyond the fast tier's budget
-@pytest.mark.parametrize("name", list(VARIANTS))
-def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
-    extra, names = VARIANTS[name]
-    rd = tmp_path / name
+@pytest.mark.slow  # ~30 s on 2 cores: beyond the fast tier's budget
+def test_the_extensions_log_checkpoint_and_resume(tmp_path):
+    extra, names = EXTENSIONS
+    rd = tmp_path / "run"
     train(cfg(steps=200, **extra), rd, progress=False, quiet=True)
     rows = list(csv.DictReader(open(rd / "metrics.csv")))
     # rows after the first policy-driven log window (the UCB bonus needs acting steps in its window)
@@ -133,11 +136,8 @@ def test_each_extension_logs_checkpoints_and_resumes(tmp_path, name):
     for n in names:
         assert all(r[n] != "" and np.isfinite(float(r[n])) for r in trained), n
     assert set(names) <= tb_tags(rd)
-    if "ucb_coef" in extra:
-        assert float(trained[-1]["explore/ucb_bonus"]) > 0
-    if "auto_alpha" in extra:
-        alphas = {r["temperature/alpha"] for r in trained}
-        assert len(alphas) > 1  # the temperature moves
+    assert float(trained[-1]["explore/ucb_bonus"]) > 0
+    assert len({r["temperature/alpha"] for r in trained}) > 1  # the temperature moves
     resume(rd, overrides={"steps": 300}, progress=False, quiet=True)
     rows = list(csv.DictReader(open(rd / "metrics.csv")))
     assert int(rows[-1]["step"]) == 300 and ckpt.list_checkpoints(rd / "checkpoints")[-1].name == "step_000000300"
