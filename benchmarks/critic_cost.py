@@ -10,7 +10,10 @@ measured side by side compare). The configurations:
 * ``lite`` (MaxEntDP) and ``lite --algo sac``: the references;
 * ``crossq --algo sac`` with critic widths 256, 512 and 1024 (the preset's);
 * ``crossq`` (MaxEntDP: QNE's K candidates through the critics) with widths 256, 512 and 1024;
-* ``lite --sampler ddim|heun --logprob-rule exact``: the exact log-density in place of Eq. 7's estimate;
+* ``lite --sampler ddim|heun --logprob-rule exact``: the exact log-density in place of Eq. 7's estimate; with
+  ``--squash tanh`` (docs/algorithm.md §6c) at the run's T = 20 sampler steps and at T = 10 (T (d + 1) network
+  evaluations for a next action and its density: at T = 10 on Hopper's d = 3, `lite`'s 20 for the sample and
+  N T_lp = 20 for Eq. 7);
 * ``lite --actor-target qne-mix|qsm|idem``: QNE with the mixture proposal (docs/algorithm.md §5b) and the
   authors' two other targets (§5).
 """
@@ -29,6 +32,12 @@ CONFIGS = [
     *[(f"crossq maxentdp {w}", "crossq", {"critic_hidden": (w, w)}) for w in (256, 512, 1024)],
     ("lite ddim exact", "lite", {"sampler": "ddim", "logprob_rule": "exact"}),
     ("lite heun exact", "lite", {"sampler": "heun", "logprob_rule": "exact"}),
+    ("lite ddim exact tanh", "lite", {"sampler": "ddim", "logprob_rule": "exact", "squash": "tanh"}),
+    (
+        "lite ddim exact tanh T=10",
+        "lite",
+        {"sampler": "ddim", "logprob_rule": "exact", "squash": "tanh", "diffusion_steps": 10},
+    ),
     ("lite qne-mix", "lite", {"actor_target": "qne-mix"}),
     ("lite qsm", "lite", {"actor_target": "qsm"}),
     ("lite idem", "lite", {"actor_target": "idem"}),
@@ -44,7 +53,7 @@ def main() -> None:
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     rows = []
-    print(f"{'configuration':22s} {'update_ms':>10s} {'matmul_ms':>9s} {'ratio':>6s} {'x lite':>7s}")
+    print(f"{'configuration':26s} {'update_ms':>10s} {'matmul_ms':>9s} {'ratio':>6s} {'x lite':>7s}")
     lite = None
     for name, preset, over in CONFIGS:
         if a.only and name not in a.only and name != "lite":
@@ -55,7 +64,7 @@ def main() -> None:
         r["vs_lite"] = round(r["ratio"] / lite, 3)
         rows.append(r)
         print(
-            f"{name:22s} {r['update_ms']:10.2f} {r['matmul_ms']:9.2f} {r['ratio']:6.3f} {r['vs_lite']:7.2f}", flush=True
+            f"{name:26s} {r['update_ms']:10.2f} {r['matmul_ms']:9.2f} {r['ratio']:6.3f} {r['vs_lite']:7.2f}", flush=True
         )
     if a.json:
         print(json.dumps(rows))

@@ -55,6 +55,9 @@ actions are the policy's own samples a ~ pi(.|s), as in the critic target. Five 
    where the two are the same distribution and exceeds it otherwise (by their KL divergence), so a gap is what the
    entropy backup and the temperature's loss mistake for entropy. On a Gaussian (SAC) run the gap is 0 up to the
    estimators' own error, which that run measures.
+   The 1-NN estimate is also computed on the first M/16 and M/4 of each state's actions (nested subsets of the
+   same draw, ``knn_ladder``): its finite-sample bias shrinks as M grows, so a 1-NN estimate that falls toward
+   -E[log pi] along the ladder measures its own bias, not a fault of log pi.
 5. **Cost**: the jitted time of each estimate at the update's batch (``--batch``, 256) and its share
    of the paper preset's whole update, timed in the same process.
 """
@@ -204,6 +207,13 @@ def sample_entropy(a: np.ndarray, bins: int = 40) -> tuple[float, float]:
     log_ball = 0.5 * d * np.log(np.pi) - gammaln(0.5 * d + 1.0)
     knn = float(d * np.mean(np.log(r)) + log_ball + digamma(m) - digamma(1))
     return marginal, knn
+
+
+def knn_ladder(a: np.ndarray, parts: tuple[int, ...] = (16, 4, 1)) -> list[tuple[int, float]]:
+    """The Kozachenko-Leonenko estimate of :func:`sample_entropy` on the first ``len(a) // p`` rows of ``a`` for each
+    ``p`` of ``parts``: (sample count, estimate) pairs, the count rising. Nested subsets of one draw, so the
+    estimates differ by the estimator's finite-sample behaviour, not by a new draw."""
+    return [(len(a) // p, sample_entropy(a[: len(a) // p])[1]) for p in parts if len(a) // p >= 2]
 
 
 class Checkpoint(NamedTuple):
@@ -508,7 +518,7 @@ class Fidelity:
         rows = []
         for T in steps:
             draw = self._draw_fn(T, ref_N, ref_T, n_logp)
-            marg, knn, xent = [], [], []
+            marg, knn, xent, ladder = [], [], [], []
             for i in range(n_states):
                 obs = jnp.broadcast_to(self.obs[i], (M, self.obs_dim))
                 a, lp = draw(self.state.actor, obs, jax.random.fold_in(k, i))
@@ -516,7 +526,9 @@ class Fidelity:
                 marg.append(h_m)
                 knn.append(h_k)
                 xent.append(-float(np.mean(np.asarray(lp, np.float64))))
+                ladder.append(knn_ladder(np.asarray(a)))
             marg, knn, xent = (np.asarray(x) for x in (marg, knn, xent))
+            by_m = np.asarray([[h for _, h in row] for row in ladder])  # (states, rungs)
             se = standard_error
             rows.append(
                 {
@@ -530,6 +542,16 @@ class Fidelity:
                     # at least this much of -E[log pi] is not the sampler's entropy (the marginal sum bounds it)
                     "gap_mean": float(np.mean(xent - marg)),
                     "gap_se": se(xent - marg),
+                    # the 1-NN estimate on M/16, M/4 and M of the same actions, and its excess over -E[log pi]
+                    "knn_ladder": [
+                        {
+                            "samples": m,
+                            "knn_mean": float(by_m[:, j].mean()),
+                            "excess_mean": float(np.mean(by_m[:, j] - xent)),
+                            "excess_se": se(by_m[:, j] - xent),
+                        }
+                        for j, (m, _) in enumerate(ladder[0])
+                    ],
                 }
             )
         if not diffusion:
@@ -737,6 +759,13 @@ def _print_sampler(t: dict) -> None:
             f"{r['gap_mean']:7.3f} +-{r['gap_se']:5.3f}",
             flush=True,
         )
+    for r in t["rows"]:
+        steps = "-" if r["sampler_steps"] is None else str(r["sampler_steps"])
+        rungs = ", ".join(
+            f"{x['samples']}: {x['knn_mean']:.3f} ({x['excess_mean']:+.3f} +-{x['excess_se']:.3f})"
+            for x in r["knn_ladder"]
+        )
+        print(f"  steps {steps}: 1-NN by sample count (its excess over -E[log pi]) {rungs}", flush=True)
 
 
 def _print_cost(cost: dict) -> None:

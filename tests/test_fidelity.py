@@ -88,6 +88,21 @@ def test_fidelity_runs_on_a_checkpoint(tmp_path):
         assert r["marginal_sum_mean"] <= smp["uniform_entropy"] + 1e-9
         assert np.isclose(r["gap_mean"], r["cross_entropy_mean"] - r["marginal_sum_mean"])
         assert all(np.isfinite(r[k]) for k in ("knn_mean", "cross_entropy_mean", "gap_se"))
+        # the 1-NN ladder: M/16, M/4 and M of the same actions; its last rung is the table's 1-NN estimate
+        assert [x["samples"] for x in r["knn_ladder"]] == [32, 128, 512]
+        assert np.isclose(r["knn_ladder"][-1]["knn_mean"], r["knn_mean"])
+        assert np.isclose(r["knn_ladder"][0]["excess_mean"], r["knn_ladder"][0]["knn_mean"] - r["cross_entropy_mean"])
+
+
+def test_knn_ladder_is_the_estimate_on_nested_subsets_and_finds_a_gaussians_entropy():
+    fidelity = _import_fidelity()
+    a = np.random.default_rng(0).normal(0.0, 0.1, size=(16000, 3))
+    ladder = fidelity.knn_ladder(a)
+    assert [m for m, _ in ladder] == [1000, 4000, 16000]
+    for m, h in ladder:
+        assert h == fidelity.sample_entropy(a[:m])[1]
+    # N(0, 0.1^2 I) in 3-D: H = 1.5 log(2 pi e 0.01); the estimator is consistent
+    assert abs(ladder[-1][1] - 1.5 * np.log(2 * np.pi * np.e * 0.01)) < 0.05
 
 
 def test_boltzmann_estimate_matches_a_truncated_gaussian():
