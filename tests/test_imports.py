@@ -134,3 +134,14 @@ def test_the_configuration_and_the_registry_import_no_jax():
         "assert algo.choices == tuple(p.POLICIES) and set(algo.choices) == {'maxentdp', 'sac'}, algo.choices"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_sweep_and_the_checkpoint_listing_import_no_jax():
+    # `maxentdp sweep`'s refusals of its options (--pin with Ray, more pinned trials than cores) come from
+    # maxentdp.sweep, so importing it must not import JAX (2-3 s); flax is imported where a state is (de)serialised
+    code = (
+        "import sys, maxentdp.sweep, maxentdp.checkpoint as c; "
+        "assert not any(m in ('jax', 'flax') or m.startswith(('jax.', 'flax.')) for m in sys.modules), 'jax imported'; "
+        "assert c.latest_step(__import__('pathlib').Path('/nonexistent')) == 0"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -24,7 +24,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from flax import serialization
 
 from ._version import __version__
 from .errors import CheckpointError, CheckpointMismatch
@@ -83,6 +82,8 @@ def _write(path: Path, data: bytes) -> None:
 def save(ckpt_root: Path, meta: CheckpointMeta, agent_state, host_arrays: dict, keep: int) -> Path:
     """Write checkpoint ``meta.step`` atomically (``meta`` with the checksums of the files filled in) and prune
     to the ``keep`` newest. Returns its path."""
+    from flax import serialization  # (imports JAX: only where a state is written or read, not to list them)
+
     ckpt_root, step = Path(ckpt_root), int(meta.step)
     final = ckpt_root / f"{PREFIX}{step:09d}"
     tmp = ckpt_root / f".tmp-{PREFIX}{step:09d}-{os.getpid()}"
@@ -169,6 +170,8 @@ def shape_problems(target_state, saved: dict) -> list[str]:
     e.g. ``"/critic/params/Dense_0/kernel: (2, 3, 32) in the checkpoint, (3, 3, 32) expected"``. Flax restores
     an array of another shape without a word, so a checkpoint loaded for a different configuration (more
     critics, wider layers) would otherwise be trained or evaluated as if it fitted."""
+    from flax import serialization  # (imports JAX: only where a state is written or read, not to list them)
+
     want, have = _flat(serialization.to_state_dict(target_state)), _flat(saved)
     out = [f"{k}: missing in the checkpoint" for k in want if k not in have]
     out += [f"{k}: in the checkpoint, not expected" for k in have if k not in want]
@@ -181,6 +184,8 @@ def shape_problems(target_state, saved: dict) -> list[str]:
 
 
 def _load_one(path: Path, target_state, with_host: bool):
+    from flax import serialization  # (imports JAX: only where a state is written or read, not to list them)
+
     meta = read_meta(path)
     agent_bytes = (path / "agent.msgpack").read_bytes()
     if _sha(agent_bytes) != meta.sha256["agent.msgpack"]:

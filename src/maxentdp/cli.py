@@ -448,7 +448,7 @@ def _sweep(args) -> int:
     exp = experiments.load(
         args.experiment, seeds=args.seeds, steps=args.steps, preset=args.preset, only=args.only, order=args.order
     )
-    from . import sweep  # (imports JAX: only once the experiment file is known to be good)
+    from . import sweep  # (after the experiment file is known to be good; it imports no JAX itself)
 
     if args.dry_run:
         exp_dir = rundir.experiment_dir(args.runs_dir, exp.name)
