@@ -8,7 +8,8 @@ checkpoint of ``RUN`` (a `maxentdp` run), the actor alone goes on training for `
 actor update (docs/algorithm.md §5: QNE with the checkpoint's *target* critics, held fixed; replay (s, a) pairs drawn
 uniformly from the checkpoint's replay buffer, batch = the run's; Adam continued from the checkpoint's moments and
 learning-rate schedule) once for each K of ``--K`` and each actor target of ``--targets`` (default: the run's own;
-``qne-mix`` is QNE with a mixture proposal, docs/algorithm.md §5b), at the temperature ``--alpha`` (default: the
+``qne-mix`` is QNE with a mixture proposal, docs/algorithm.md §5b; ``idem`` once for each ``--grad-shares`` value,
+its blend with QNE, §5), at the temperature ``--alpha`` (default: the
 checkpoint's α).
 Every ``--every`` updates it measures the entropy of the policy's sampled actions at ``--states`` fixed states
 (``--samples`` actions each, the run's sampler) by the marginal histogram sum of
@@ -78,6 +79,9 @@ def main() -> None:
     p.add_argument("--K", default="32,128", help="comma-separated candidate counts")
     p.add_argument("--targets", default=None, help="comma-separated actor targets (default: the run's own)")
     p.add_argument("--mix-widths", default=None, help="comma-separated --qne-mix-width values of qne-mix (default 1.5)")
+    p.add_argument(
+        "--grad-shares", default=None, help="comma-separated --grad-share values of idem (default: the run's, 1)"
+    )
     p.add_argument("--clip-target", action="store_true", help="--clip-target for every target (docs/algorithm.md §5)")
     p.add_argument(
         "--actions",
@@ -115,10 +119,17 @@ def main() -> None:
     rows = []
     targets = a.targets.split(",") if a.targets else [cfg.actor_target]
     widths = [float(w) for w in a.mix_widths.split(",")] if a.mix_widths else [cfg.qne_mix_width]
-    runs = [(t, k, w) for t in targets for k in ks for w in (widths if t == "qne-mix" else [cfg.qne_mix_width])]
-    for target, K, width in runs:
+    shares = [float(x) for x in a.grad_shares.split(",")] if a.grad_shares else [cfg.grad_share]
+    runs = [
+        (t, k, w, g)
+        for t in targets
+        for k in ks
+        for w in (widths if t == "qne-mix" else [cfg.qne_mix_width])
+        for g in (shares if t == "idem" else [cfg.grad_share])
+    ]
+    for target, K, width, share in runs:
         clip = a.clip_target or cfg.clip_target
-        over = dict(qne_candidates=K, actor_target=target, qne_mix_width=width, clip_target=clip)
+        over = dict(qne_candidates=K, actor_target=target, qne_mix_width=width, clip_target=clip, grad_share=share)
         agent = Learner(dataclasses.replace(cfg, **over), obs_dim, act_dim)
         step = make_step(agent.policy, agent.actor_tx, st, O, A, alpha, cfg.batch_size, a.actions)
 
@@ -134,12 +145,13 @@ def main() -> None:
                 w_max = float(np.mean(np.asarray(w[-min(len(w), 200) :])))
                 curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max})
                 print(
-                    f"  {target}{f' width {width:g}' if target == 'qne-mix' else ''} K={K:5d} after {u:6d} updates: "
+                    f"  {target}{f' width {width:g}' if target == 'qne-mix' else ''}"
+                    f"{f' share {share:g}' if target == 'idem' else ''} K={K:5d} after {u:6d} updates: "
                     f"sampled entropy {h:7.3f} +- {se:.3f} | "
                     f"largest QNE weight {w_max:.3f} | {time.perf_counter() - t0:.0f} s",
                     flush=True,
                 )
-        rows.append({"target": target, "K": K, "mix_width": width, "curve": curve})
+        rows.append({"target": target, "K": K, "mix_width": width, "grad_share": share, "curve": curve})
     if a.json:
         out = {
             "run_dir": str(a.run_dir),

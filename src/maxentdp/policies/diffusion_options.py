@@ -38,6 +38,13 @@ class DiffusionOptions:
         GROUP,
         number(0, lo_open=True, what="the proposal width", fix="For example 1.5."),
     )
+    grad_share: float = option(
+        1.0,
+        "With --actor-target idem: the share of iDEM's gradient target in eps*, the rest QNE's target from the same "
+        "K candidates and weights (docs/algorithm.md §5); 1 is iDEM alone, 0 QNE. Other targets ignore it.",
+        GROUP,
+        number(0, 1, what="a share", fix="For example 0.5."),
+    )
     clip_target: bool = option(
         False,
         "Hold the actor target's implied posterior mean E[a_0|a_t] in the action box (eps* recomputed from the "

@@ -168,7 +168,9 @@ class DiffusionPolicy:
             eps_star, w = dfn.mixture_qne_target(qk, eps_k, log_corr, alpha)
         if o.actor_target == "idem":  # the candidates' scores (in u with --squash tanh)
             gk, temperature = self._score(lambda a: q_cand(h, a).sum(), x0, alpha)
-            eps_star = dfn.idem_target(gk, w, ab, temperature)
+            eps_idem = dfn.idem_target(gk, w, ab, temperature)
+            # --grad-share: a convex blend with QNE's target of the same candidates (1: iDEM alone, exactly)
+            eps_star = eps_idem if o.grad_share == 1.0 else dfn.blend_targets(eps_star, eps_idem, o.grad_share)
         if o.clip_target:  # the implied posterior mean held in the box (with --squash tanh: the candidates' range)
             eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, self.box)
         return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}

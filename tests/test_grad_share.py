@@ -1,0 +1,90 @@
+"""``--grad-share`` (docs/algorithm.md §5): iDEM's gradient target blended with QNE's, against closed forms."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import tiny_pendulum_learner
+from maxentdp import diffusion as dfn
+from maxentdp.config import ConfigError, make_config, validate
+
+ALPHA, SIG = 0.3, 0.1
+MODES = jnp.array([[0.5, 0.4], [-0.5, -0.4]])
+
+
+def q_two_modes(a):
+    """Q / alpha = log(N(a; c1, sig^2 I) + N(a; c2, sig^2 I)) up to a constant: an even two-mode Boltzmann policy."""
+    sq = jnp.sum((a[..., None, :] - MODES) ** 2, -1)
+    return ALPHA * jax.scipy.special.logsumexp(-sq / (2 * SIG**2), axis=-1)
+
+
+def exact_posterior_noise(a_t, ab):
+    """E[eps | a_t] of the two-mode policy: sum_i r_i sqrt(1-ab) (a_t - sqrt(ab) c_i) / (ab sig^2 + 1 - ab)."""
+    v = ab * SIG**2 + 1 - ab
+    log_r = -jnp.sum((a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * MODES) ** 2, -1) / (2 * v)
+    per_mode = jnp.sqrt(1 - ab)[:, None, :] * (a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * MODES) / v[:, None, :]
+    return jnp.sum(jax.nn.softmax(log_r, axis=-1)[..., None] * per_mode, axis=1)
+
+
+def two_mode_targets(t, K=20000, B=64):
+    """QNE's and iDEM's targets from the same K candidates at noise level t, and the exact posterior noise."""
+    ab = dfn.alpha_bar(jnp.full((B, 1), t))
+    k0, k1, k2, k3 = jax.random.split(jax.random.PRNGKey(int(t * 100) + 3), 4)
+    a0 = MODES[jax.random.bernoulli(k0, 0.5, (B,)).astype(jnp.int32)] + SIG * jax.random.normal(k1, (B, 2))
+    a_t = jnp.sqrt(ab) * a0 + jnp.sqrt(1 - ab) * jax.random.normal(k2, (B, 2))
+    eps_k, cand = dfn.qne_candidates(k3, a_t, ab, K)
+    qne, w = dfn.qne_target(q_two_modes(cand), eps_k, ALPHA)
+    grad = jax.grad(lambda a: q_two_modes(a).sum())(cand)
+    return qne, dfn.idem_target(grad, w, ab, ALPHA), exact_posterior_noise(a_t, ab)
+
+
+def errors(est, exact):
+    err = np.abs(np.asarray(est - exact))
+    return float(np.median(err)), float(np.mean(err))
+
+
+@pytest.mark.parametrize("t", [0.02, 0.05, 0.1])
+def test_idem_and_its_blend_with_qne_match_the_exact_posterior_noise_of_a_two_mode_policy(t):
+    qne, idem, exact = two_mode_targets(t)
+    for est in (qne, idem, dfn.blend_targets(qne, idem, 0.5), dfn.blend_targets(qne, idem, 0.25)):
+        median, mean = errors(est, exact)
+        assert median < 0.03 and mean < 0.06, (median, mean)
+    # the blend is the convex combination, by hand
+    np.testing.assert_allclose(dfn.blend_targets(qne, idem, 0.25), 0.75 * qne + 0.25 * idem, rtol=1e-6)
+
+
+def test_idem_s_error_grows_with_the_noise_level_and_the_blend_halves_it():
+    """iDEM's summands are the Boltzmann score (about 1/sig per dimension near a mode) times sqrt(1 - ab)/sqrt(ab):
+    at t = 0.3 and K = 20,000 its Monte-Carlo error is several times QNE's, whose summands are the noises
+    themselves; a blend with share s carries about s of it."""
+    qne, idem, exact = two_mode_targets(0.3)
+    e_qne, e_idem, e_half = (errors(x, exact)[0] for x in (qne, idem, dfn.blend_targets(qne, idem, 0.5)))
+    assert e_idem > 3 * e_qne, (e_idem, e_qne)
+    assert e_half < 0.7 * e_idem, (e_half, e_idem)
+
+
+def test_the_policy_blends_the_two_targets_of_the_same_candidates():
+    """Through the policy's actor target, with the same keys: --grad-share s gives (1 - s) QNE + s iDEM, each as its
+    own --actor-target computes it; --grad-share 1 is iDEM itself."""
+
+    def target(**options):
+        agent, st, obs, k = tiny_pendulum_learner(**options)
+        act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (obs.shape[0], agent.act_dim)))
+        a_t, ab, _ = dfn.noise_actions(jax.random.PRNGKey(3), act)
+        return agent.policy.actor_target(st.critic_target, obs, a_t, ab, 0.05, jax.random.PRNGKey(4), None)[0]
+
+    qne, idem = target(actor_target="qne"), target(actor_target="idem")
+    assert float(jnp.max(jnp.abs(qne - idem))) > 1e-3  # the two targets differ, so the blend is a real test
+    np.testing.assert_array_equal(target(actor_target="idem", grad_share=1.0), idem)
+    blend = target(actor_target="idem", grad_share=0.3)
+    np.testing.assert_allclose(blend, 0.7 * qne + 0.3 * idem, rtol=1e-5, atol=1e-6)
+
+
+def test_grad_share_is_a_share():
+    validate(make_config("lite", actor_target="idem", grad_share=0.5))
+    validate(make_config("lite", actor_target="idem", grad_share=0.0))
+    with pytest.raises(ConfigError, match="grad-share"):
+        validate(make_config("lite", actor_target="idem", grad_share=1.5))
