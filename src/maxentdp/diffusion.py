@@ -386,7 +386,8 @@ def blend_targets(eps_qne, eps_idem, share: float):
     """``--grad-share``: (1 - share) eps*_QNE + share eps*_iDEM. Both estimate the same posterior noise
     E[eps | a_t] of the Boltzmann policy (QNE from the candidates' noises, iDEM from their Q-gradients, by the
     score identity; docs/algorithm.md §5), so any convex blend is consistent in K too; at finite K it mixes QNE's
-    pull toward the candidates' proposal with iDEM's overshoot."""
+    floor (a convex combination of the candidates' noises) with iDEM's Monte-Carlo error, which grows with the
+    noise level."""
     return (1.0 - share) * eps_qne + share * eps_idem
 
 
