@@ -522,11 +522,12 @@ class Fidelity:
             for i in range(n_states):
                 obs = jnp.broadcast_to(self.obs[i], (M, self.obs_dim))
                 a, lp = draw(self.state.actor, obs, jax.random.fold_in(k, i))
-                h_m, h_k = sample_entropy(np.asarray(a), bins)
+                a = np.asarray(a)
+                h_m, h_k = sample_entropy(a, bins)
                 marg.append(h_m)
                 knn.append(h_k)
                 xent.append(-float(np.mean(np.asarray(lp, np.float64))))
-                ladder.append(knn_ladder(np.asarray(a)))
+                ladder.append(knn_ladder(a, (16, 4)) + [(M, h_k)])  # the full-M rung is h_k, computed above
             marg, knn, xent = (np.asarray(x) for x in (marg, knn, xent))
             by_m = np.asarray([[h for _, h in row] for row in ladder])  # (states, rungs)
             se = standard_error
