@@ -84,6 +84,30 @@ def tiny_pendulum_learner(**options):
     return agent, agent.init(jax.random.PRNGKey(0)), obs, jax.random.PRNGKey(2)
 
 
+def two_mode_q(a, modes, sig: float, alpha: float):
+    """Q with Q / alpha = log(N(a; c_1, sig^2 I) + N(a; c_2, sig^2 I)) up to a constant: its Boltzmann policy is the
+    even two-mode mixture with means ``modes`` (2, d). ``a`` (..., d) -> (...)."""
+    import jax
+    import jax.numpy as jnp
+
+    sq = jnp.sum((a[..., None, :] - modes) ** 2, -1)
+    return alpha * jax.scipy.special.logsumexp(-sq / (2 * sig**2), axis=-1)
+
+
+def two_mode_posterior_noise(a_t, ab, modes, sig: float):
+    """The exact target noise of that policy, E[eps | a_t] = sum_i r_i(a_t) sqrt(1-ab) (a_t - sqrt(ab) c_i) /
+    (ab sig^2 + 1 - ab), with the responsibilities r_i(a_t) proportional to N(a_t; sqrt(ab) c_i, (ab sig^2 + 1 - ab)
+    I). ``a_t`` (B, d), ``ab`` (B, 1) -> (exact (B, d), r (B, 2), each mode's noise (B, 2, d))."""
+    import jax
+    import jax.numpy as jnp
+
+    v = ab * sig**2 + 1 - ab  # (B, 1): the variance of a_t under one mode
+    log_r = -jnp.sum((a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * modes) ** 2, -1) / (2 * v)
+    r = jax.nn.softmax(log_r, axis=-1)
+    per_mode = jnp.sqrt(1 - ab)[:, None, :] * (a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * modes) / v[:, None, :]
+    return jnp.sum(r[..., None] * per_mode, axis=1), r, per_mode
+
+
 def for_sac(options: dict) -> dict:
     """``options`` without those the diffusion policy alone reads: ``--algo sac`` refuses them when given."""
     from maxentdp.policies.diffusion_options import DiffusionOptions

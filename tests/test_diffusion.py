@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import two_mode_posterior_noise, two_mode_q
 from maxentdp import diffusion as dfn
 
 # Eq. 7 compiled as one program, as training runs it: op by op, most of these tests' time went into compiling each
@@ -240,14 +241,8 @@ def test_qne_matches_the_exact_posterior_noise_of_a_two_mode_policy(t):
     a0 = c[mode] + sig * jax.random.normal(k1, (B, 2))
     a_t = jnp.sqrt(ab) * a0 + jnp.sqrt(1 - ab) * jax.random.normal(k2, (B, 2))
     eps_k, cand = dfn.qne_candidates(k3, a_t, ab, K)
-    sq = jnp.sum((cand[:, :, None, :] - c) ** 2, -1)  # (B, K, 2 modes)
-    q = alpha * jax.scipy.special.logsumexp(-sq / (2 * sig**2), axis=-1)
-    est, _ = dfn.qne_target(q, eps_k, alpha)
-    v = ab * sig**2 + 1 - ab  # (B, 1): the variance of a_t under one mode
-    log_r = -jnp.sum((a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * c) ** 2, -1) / (2 * v)  # (B, 2)
-    r = jax.nn.softmax(log_r, axis=-1)
-    per_mode = jnp.sqrt(1 - ab)[:, None, :] * (a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * c) / v[:, None, :]
-    exact = jnp.sum(r[..., None] * per_mode, axis=1)
+    est, _ = dfn.qne_target(two_mode_q(cand, c, sig, alpha), eps_k, alpha)
+    exact, r, per_mode = two_mode_posterior_noise(a_t, ab, c, sig)
     err = np.abs(np.asarray(est - exact))
     assert np.median(err) < 0.03, np.median(err)
     assert np.mean(err) < 0.06

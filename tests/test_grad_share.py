@@ -7,26 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import tiny_pendulum_learner
+from conftest import tiny_pendulum_learner, two_mode_posterior_noise, two_mode_q
 from maxentdp import diffusion as dfn
 from maxentdp.config import ConfigError, make_config, validate
 
 ALPHA, SIG = 0.3, 0.1
-MODES = jnp.array([[0.5, 0.4], [-0.5, -0.4]])
-
-
-def q_two_modes(a):
-    """Q / alpha = log(N(a; c1, sig^2 I) + N(a; c2, sig^2 I)) up to a constant: an even two-mode Boltzmann policy."""
-    sq = jnp.sum((a[..., None, :] - MODES) ** 2, -1)
-    return ALPHA * jax.scipy.special.logsumexp(-sq / (2 * SIG**2), axis=-1)
-
-
-def exact_posterior_noise(a_t, ab):
-    """E[eps | a_t] of the two-mode policy: sum_i r_i sqrt(1-ab) (a_t - sqrt(ab) c_i) / (ab sig^2 + 1 - ab)."""
-    v = ab * SIG**2 + 1 - ab
-    log_r = -jnp.sum((a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * MODES) ** 2, -1) / (2 * v)
-    per_mode = jnp.sqrt(1 - ab)[:, None, :] * (a_t[:, None, :] - jnp.sqrt(ab)[:, None, :] * MODES) / v[:, None, :]
-    return jnp.sum(jax.nn.softmax(log_r, axis=-1)[..., None] * per_mode, axis=1)
+MODES = jnp.array([[0.5, 0.4], [-0.5, -0.4]])  # the two-mode policy of tests/test_diffusion.py's QNE check
 
 
 def two_mode_targets(t, K=20000, B=64):
@@ -36,9 +22,9 @@ def two_mode_targets(t, K=20000, B=64):
     a0 = MODES[jax.random.bernoulli(k0, 0.5, (B,)).astype(jnp.int32)] + SIG * jax.random.normal(k1, (B, 2))
     a_t = jnp.sqrt(ab) * a0 + jnp.sqrt(1 - ab) * jax.random.normal(k2, (B, 2))
     eps_k, cand = dfn.qne_candidates(k3, a_t, ab, K)
-    qne, w = dfn.qne_target(q_two_modes(cand), eps_k, ALPHA)
-    grad = jax.grad(lambda a: q_two_modes(a).sum())(cand)
-    return qne, dfn.idem_target(grad, w, ab, ALPHA), exact_posterior_noise(a_t, ab)
+    qne, w = dfn.qne_target(two_mode_q(cand, MODES, SIG, ALPHA), eps_k, ALPHA)
+    grad = jax.grad(lambda a: two_mode_q(a, MODES, SIG, ALPHA).sum())(cand)
+    return qne, dfn.idem_target(grad, w, ab, ALPHA), two_mode_posterior_noise(a_t, ab, MODES, SIG)[0]
 
 
 def errors(est, exact):
