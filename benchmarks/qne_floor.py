@@ -82,6 +82,11 @@ def main() -> None:
     p.add_argument(
         "--grad-shares", default=None, help="comma-separated --grad-share values of idem (default: the run's, 1)"
     )
+    p.add_argument(
+        "--share-schedules",
+        default=None,
+        help="comma-separated --grad-share-schedule values of idem, constant and/or signal (default: the run's)",
+    )
     p.add_argument("--clip-target", action="store_true", help="--clip-target for every target (docs/algorithm.md §5)")
     p.add_argument(
         "--actions",
@@ -120,16 +125,19 @@ def main() -> None:
     targets = a.targets.split(",") if a.targets else [cfg.actor_target]
     widths = [float(w) for w in a.mix_widths.split(",")] if a.mix_widths else [cfg.qne_mix_width]
     shares = [float(x) for x in a.grad_shares.split(",")] if a.grad_shares else [cfg.grad_share]
+    schedules = a.share_schedules.split(",") if a.share_schedules else [cfg.grad_share_schedule]
     runs = [
-        (t, k, w, g)
+        (t, k, w, g, sc)
         for t in targets
         for k in ks
         for w in (widths if t == "qne-mix" else [cfg.qne_mix_width])
         for g in (shares if t == "idem" else [cfg.grad_share])
+        for sc in (schedules if t == "idem" else [cfg.grad_share_schedule])
     ]
-    for target, K, width, share in runs:
+    for target, K, width, share, schedule in runs:
         clip = a.clip_target or cfg.clip_target
         over = dict(qne_candidates=K, actor_target=target, qne_mix_width=width, clip_target=clip, grad_share=share)
+        over["grad_share_schedule"] = schedule
         agent = Learner(dataclasses.replace(cfg, **over), obs_dim, act_dim)
         step = make_step(agent.policy, agent.actor_tx, st, O, A, alpha, cfg.batch_size, a.actions)
 
@@ -146,12 +154,21 @@ def main() -> None:
                 curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max})
                 print(
                     f"  {target}{f' width {width:g}' if target == 'qne-mix' else ''}"
-                    f"{f' share {share:g}' if target == 'idem' else ''} K={K:5d} after {u:6d} updates: "
+                    f"{f' share {share:g} {schedule}' if target == 'idem' else ''} K={K:5d} after {u:6d} updates: "
                     f"sampled entropy {h:7.3f} +- {se:.3f} | "
                     f"largest QNE weight {w_max:.3f} | {time.perf_counter() - t0:.0f} s",
                     flush=True,
                 )
-        rows.append({"target": target, "K": K, "mix_width": width, "grad_share": share, "curve": curve})
+        rows.append(
+            {
+                "target": target,
+                "K": K,
+                "mix_width": width,
+                "grad_share": share,
+                "grad_share_schedule": schedule,
+                "curve": curve,
+            }
+        )
     if a.json:
         out = {
             "run_dir": str(a.run_dir),

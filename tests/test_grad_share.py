@@ -35,7 +35,8 @@ def errors(est, exact):
 @pytest.mark.parametrize("t", [0.02, 0.05, 0.1])
 def test_idem_and_its_blend_with_qne_match_the_exact_posterior_noise_of_a_two_mode_policy(t):
     qne, idem, exact = two_mode_targets(t)
-    for est in (qne, idem, dfn.blend_targets(qne, idem, 0.5), dfn.blend_targets(qne, idem, 0.25)):
+    signal = dfn.blend_targets(qne, idem, dfn.alpha_bar(jnp.full((qne.shape[0], 1), t)))  # --grad-share-schedule
+    for est in (qne, idem, dfn.blend_targets(qne, idem, 0.5), dfn.blend_targets(qne, idem, 0.25), signal):
         median, mean = errors(est, exact)
         assert median < 0.03 and mean < 0.06, (median, mean)
     # the blend is the convex combination, by hand
@@ -67,6 +68,11 @@ def test_the_policy_blends_the_two_targets_of_the_same_candidates():
     np.testing.assert_array_equal(target(actor_target="idem", grad_share=1.0), idem)
     blend = target(actor_target="idem", grad_share=0.3)
     np.testing.assert_allclose(blend, 0.7 * qne + 0.3 * idem, rtol=1e-5, atol=1e-6)
+    # --grad-share-schedule signal: the share of each sample is s * alpha_bar_t of its own noise level
+    ab = np.asarray(dfn.noise_actions(jax.random.PRNGKey(3), jnp.zeros((qne.shape[0], 1)))[1])
+    assert ab.min() < 0.2 and ab.max() > 0.8  # noise levels on both sides, so the schedule is tested
+    signal = target(actor_target="idem", grad_share=0.6, grad_share_schedule="signal")
+    np.testing.assert_allclose(signal, (1 - 0.6 * ab) * qne + 0.6 * ab * idem, rtol=1e-5, atol=1e-6)
 
 
 def test_grad_share_is_a_share():

@@ -45,6 +45,14 @@ class DiffusionOptions:
         GROUP,
         number(0, 1, what="a share", fix="For example 0.5."),
     )
+    grad_share_schedule: str = option(
+        "constant",
+        "With --actor-target idem: how --grad-share varies with the noise level of each training sample: "
+        "'constant', or 'signal' (the share at noise level t is s * alpha_bar_t: iDEM's gradient target where the "
+        "noise is small and its Monte-Carlo error too, QNE's where it is large; docs/algorithm.md §5).",
+        GROUP,
+        choices=("constant", "signal"),
+    )
     clip_target: bool = option(
         False,
         "Hold the actor target's implied posterior mean E[a_0|a_t] in the action box (eps* recomputed from the "

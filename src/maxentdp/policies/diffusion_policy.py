@@ -169,8 +169,14 @@ class DiffusionPolicy:
         if o.actor_target == "idem":  # the candidates' scores (in u with --squash tanh)
             gk, temperature = self._score(lambda a: q_cand(h, a).sum(), x0, alpha)
             eps_idem = dfn.idem_target(gk, w, ab, temperature)
-            # --grad-share: a convex blend with QNE's target of the same candidates (1: iDEM alone, exactly)
-            eps_star = eps_idem if o.grad_share == 1.0 else dfn.blend_targets(eps_star, eps_idem, o.grad_share)
+            # --grad-share: a convex blend with QNE's target of the same candidates (1, constant: iDEM alone,
+            # exactly); --grad-share-schedule signal scales the share by alpha_bar_t of each sample
+            if o.grad_share_schedule == "signal":
+                eps_star = dfn.blend_targets(eps_star, eps_idem, o.grad_share * ab)
+            elif o.grad_share == 1.0:
+                eps_star = eps_idem
+            else:
+                eps_star = dfn.blend_targets(eps_star, eps_idem, o.grad_share)
         if o.clip_target:  # the implied posterior mean held in the box (with --squash tanh: the candidates' range)
             eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, self.box)
         return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
