@@ -189,7 +189,6 @@ def import_benchmark(name: str):
 LONGEST_S = {
     "tests/test_learning.py::test_fast_preset_learns_pendulum": 475,
     "tests/test_multigoal.py::test_maxentdp_heads_for_at_least_three_goals": 231,  # alone, 2026-12-21
-    "tests/test_sweep.py::test_ray_sweep_stopped_midway_resumes": 325,
     "tests/test_sweep.py::test_local_sweep_killed_midway_resumes_retries_and_skips": 174,
     "tests/test_fidelity.py::test_fidelity_runs_on_a_checkpoint": 126,
     "tests/test_learning.py::test_sac_baseline_learns_pendulum": 118,

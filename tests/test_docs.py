@@ -14,17 +14,18 @@ README = Path(__file__).resolve().parent.parent / "README.md"
 
 def test_table_lists_every_option_and_preset_value():
     table = docs_tables.options_table()
-    # paper, lite, crossq, fast, accepts, resume
-    assert "| `--qne-candidates` | 500 | 32 | 32 | 32 | integer ≥ 1 |  |" in table
-    assert "| `--logprob-samples` | 50 | 2 | 2 | 4 |" in table
+    # paper, lite, lite-exact, crossq, fast, accepts, resume
+    assert "| `--qne-candidates` | 500 | 32 | 32 | 32 | 32 | integer ≥ 1 |  |" in table
+    assert "| `--logprob-samples` | 50 | 2 | 2 | 2 | 4 |" in table
+    assert "| `--diffusion-steps` | 20 |  | 10 |  |  | integer ≥ 1 |  |" in table
     rule = (
-        "| `--logprob-rule` | paper | midpoint | midpoint |  | paper, midpoint, exact; "
+        "| `--logprob-rule` | paper | midpoint | exact | midpoint |  | paper, midpoint, exact; "
         "'exact' needs --sampler ddim or heun |"
     )
     assert rule + "  |" in table
-    assert "| `--critic-hidden` | 256,256 |  | 1024,1024 |  | comma-separated integers ≥ 1 |  |" in table
-    assert "| `--eval-episodes` | 10 |  |  | 5 | integer ≥ 0 | yes |" in table
-    assert "| `--start-steps` | 10000 | 5000 | 5000 | 1000 | integer ≥ 0; < --steps; 0 or ≥ --batch-size |  |" in table
+    assert "| `--critic-hidden` | 256,256 |  |  | 1024,1024 |  | comma-separated integers ≥ 1 |  |" in table
+    assert "| `--eval-episodes` | 10 |  |  |  | 5 | integer ≥ 0 | yes |" in table
+    assert "| `--start-steps` | 10000 | 5000 | 5000 | 5000 | 1000 | integer ≥ 0; < --steps; 0 or ≥ --batch-size |  |" in table
     rows = [line for line in table.splitlines() if line.startswith("| `--")]
     assert [r.split("`")[1] for r in rows] == [o.flag for g in config.GROUPS for o in config.options() if o.group == g]
     assert len(rows) == len(docs_tables.Config.__dataclass_fields__)
@@ -32,7 +33,7 @@ def test_table_lists_every_option_and_preset_value():
     assert re.findall(r"^### (.+)$", table, flags=re.M) == [g[0].upper() + g[1:] for g in config.GROUPS]
     for line in table.splitlines():
         if line.startswith("|"):
-            assert len(re.split(r"(?<!\\)\|", line)) == 10, line
+            assert len(re.split(r"(?<!\\)\|", line)) == 11, line
     resume = {r.split("`")[1] for r in rows if r.split(" | ")[-2] == "yes"}
     assert resume == {"--" + n.replace("_", "-") for n in config.RESUME_SAFE} and "--steps" in resume
 

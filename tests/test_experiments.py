@@ -49,6 +49,7 @@ def test_sac_baseline_and_every_shipped_file_loads():
         "sac-baseline",
         "mujoco-100k",
         "mujoco-100k-causes",
+        "mujoco-100k-exact",
         "multigoal",
     }
     exp = experiments.load("sac-baseline")
@@ -237,3 +238,39 @@ envs = ["Pendulum-v1"]
         experiments.write_config_file(t.config, f)
         cfg = train_config("--config", str(f))
         assert cfg.wandb is True and cfg.wandb_project == "mine" and cfg.wandb_group == groups[t.variant]
+
+
+def test_mujoco_100k_exact_grid_and_its_sac_trials_are_mujoco_100ks():
+    """The lite-exact study: 4 tasks x 4 variants + Swimmer's RND pair, 3 seeds; its SAC trials differ from
+    mujoco-100k's (whose record they reuse through --skip-recorded) only in the preset's name and in options SAC
+    does not read; its CrossQ trials are SAC on the crossq preset's critics in CrossQ's configuration."""
+    from maxentdp.policies.diffusion_options import DiffusionOptions
+
+    trials = experiments.load("mujoco-100k-exact").trials
+    envs = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Swimmer-v5")
+    four = ("exact", "exact-auto-alpha", "sac", "crossq-sac")
+    assert len(trials) == 54
+    assert {(t.env, t.variant) for t in trials} == {(e, v) for e in envs for v in four} | {
+        ("Swimmer-v5", "exact-rnd"),
+        ("Swimmer-v5", "exact-auto-alpha-rnd"),
+    }
+    diffusion = {f.name for f in dataclasses.fields(DiffusionOptions)}
+    old_sac = {(t.env, t.seed): t.config for t in experiments.load("mujoco-100k", only=["*/sac"]).trials}
+    for t in trials:
+        c = t.config
+        if t.variant == "sac" and t.env != "Swimmer-v5":
+            old = old_sac[t.env, t.seed]
+            differ = {f.name for f in dataclasses.fields(c) if getattr(c, f.name) != getattr(old, f.name)}
+            assert differ <= diffusion | {"preset"}, differ
+        elif t.variant == "crossq-sac":
+            crossq = make_config("crossq")
+            assert (c.algo, c.critic_style, c.actor_norm, c.start_steps, c.temperature) == (
+                "sac", "crossq", "renorm", 256, 1.0
+            )
+            for name in ("critic_hidden", "critic_lr", "actor_lr", "critic_beta1", "actor_beta1", "policy_delay"):
+                assert getattr(c, name) == getattr(crossq, name), name
+        elif t.variant != "sac":
+            assert (c.algo, c.sampler, c.logprob_rule, c.squash, c.diffusion_steps) == (
+                "maxentdp", "ddim", "exact", "tanh", 10
+            )
+            assert c.auto_alpha == ("auto-alpha" in t.variant) and c.rnd == t.variant.endswith("rnd")

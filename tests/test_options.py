@@ -158,3 +158,15 @@ def test_a_resumed_run_refuses_a_preset_or_a_configuration_file(tmp_path, capsys
         assert f"{flag} starts a new run" in err and f"Drop {flag}" in err and "Traceback" not in err
     with pytest.raises(ConfigError, match="preset starts a new run"):
         maxentdp.train(resume=tmp_path / "run", preset="lite")
+
+
+def test_lite_exact_is_lite_with_the_exact_density_and_changes_nothing_sac_reads():
+    """``--preset lite-exact``: lite plus the DDIM sampler, the exact log-density, the tanh squash and T = 10; the
+    options it changes are all the diffusion policy's own, so a SAC run under it is a SAC run under lite."""
+    lite, exact = config.make_config("lite"), config.make_config("lite-exact")
+    differ = {f.name for f in dataclasses.fields(config.Config) if getattr(lite, f.name) != getattr(exact, f.name)}
+    assert differ == {"preset", "sampler", "logprob_rule", "squash", "diffusion_steps"}
+    assert (exact.sampler, exact.logprob_rule, exact.squash, exact.diffusion_steps) == ("ddim", "exact", "tanh", 10)
+    assert differ - {"preset"} <= names(DiffusionOptions)
+    config.validate(exact)
+    config.validate(config.make_config("lite-exact", algo="sac"))

@@ -70,6 +70,16 @@ def reference_temperature(cfg: Config) -> float:
     return float(t if t is not None else cfg.resolved_temperature)
 
 
+_LITE = dict(
+    start_steps=5_000,
+    qne_candidates=32,
+    logprob_samples=2,
+    logprob_steps=10,
+    logprob_rule="midpoint",
+    eval_every=5_000,
+    checkpoint_every=5_000,
+)
+
 # Changes from the paper configuration, measured on InvertedPendulum-v5 (benchmarks/RESULTS.md).
 PRESETS = {
     "paper": {},
@@ -77,15 +87,13 @@ PRESETS = {
     # fidelity table of benchmarks/RESULTS.md ("lite") says lose least for their cost (measured on a
     # trained Hopper-v5 policy; the same section times its update against paper's); for 1e5-step
     # MuJoCo runs on a CPU. Warm-up 5k steps (of a 1e5 budget) and evaluation/checkpoints every 5k.
-    "lite": dict(
-        start_steps=5_000,
-        qne_candidates=32,
-        logprob_samples=2,
-        logprob_steps=10,
-        logprob_rule="midpoint",
-        eval_every=5_000,
-        checkpoint_every=5_000,
-    ),
+    "lite": _LITE,
+    # lite with the exact log-density (docs/algorithm.md §6b, §6c): the deterministic DDIM sampler, the diffusion
+    # on u = atanh(a), and log pi by the change of variables through the sampler instead of Eq. 7's estimate, so
+    # that -E[log pi] is the entropy of the actions taken and --auto-alpha settles; T = 10 sampler steps, where
+    # a next action and its density cost what lite's sample and estimate cost (benchmarks/RESULTS.md,
+    # "lite-exact"). Everything else is lite's; SAC reads none of these options (a SAC run is lite's).
+    "lite-exact": {**_LITE, "sampler": "ddim", "logprob_rule": "exact", "squash": "tanh", "diffusion_steps": 10},
     # CrossQ's critics and optimiser (Bhatt et al. 2024, as Stable-Baselines-Jax ships them: 2 x 1024
     # batch-renormalised critics, no target networks, learning rates 1e-3, Adam beta1 0.5, policy delay 3)
     # with lite's estimators, warm-up and evaluation; measured in benchmarks/RESULTS.md ("crossq").
@@ -351,7 +359,8 @@ class SharedOptions:
     preset: str = _opt(
         "paper",
         "Preset the other values start from: 'paper' (the paper exactly), 'lite' (the "
-        "paper's algorithm and networks with cheaper estimators, for MuJoCo on a CPU), 'crossq' (lite "
+        "paper's algorithm and networks with cheaper estimators, for MuJoCo on a CPU), 'lite-exact' (lite with the "
+        "exact log-density of a deterministic sampler on tanh-squashed actions, T = 10), 'crossq' (lite "
         "with CrossQ's critics and optimiser, Bhatt et al. 2024) or 'fast' (tiny, for toy tasks and tests).",
         RUN,
         choices=tuple(PRESETS),
