@@ -25,7 +25,8 @@ def test_table_lists_every_option_and_preset_value():
     assert rule + "  |" in table
     assert "| `--critic-hidden` | 256,256 |  |  | 1024,1024 |  | comma-separated integers ≥ 1 |  |" in table
     assert "| `--eval-episodes` | 10 |  |  |  | 5 | integer ≥ 0 | yes |" in table
-    assert "| `--start-steps` | 10000 | 5000 | 5000 | 5000 | 1000 | integer ≥ 0; < --steps; 0 or ≥ --batch-size |  |" in table
+    start = "| `--start-steps` | 10000 | 5000 | 5000 | 5000 | 1000 | integer ≥ 0; < --steps; 0 or ≥ --batch-size |  |"
+    assert start in table
     rows = [line for line in table.splitlines() if line.startswith("| `--")]
     assert [r.split("`")[1] for r in rows] == [o.flag for g in config.GROUPS for o in config.options() if o.group == g]
     assert len(rows) == len(docs_tables.Config.__dataclass_fields__)
