@@ -264,21 +264,11 @@ def test_mujoco_100k_exact_grid_and_its_sac_trials_are_mujoco_100ks():
             assert differ <= diffusion | {"preset"}, differ
         elif t.variant == "crossq-sac":
             crossq = make_config("crossq")
-            assert (c.algo, c.critic_style, c.actor_norm, c.start_steps, c.temperature) == (
-                "sac",
-                "crossq",
-                "renorm",
-                256,
-                1.0,
-            )
+            got = (c.algo, c.critic_style, c.actor_norm, c.start_steps, c.temperature)
+            assert got == ("sac", "crossq", "renorm", 256, 1.0)
             for name in ("critic_hidden", "critic_lr", "actor_lr", "critic_beta1", "actor_beta1", "policy_delay"):
                 assert getattr(c, name) == getattr(crossq, name), name
         elif t.variant != "sac":
-            assert (c.algo, c.sampler, c.logprob_rule, c.squash, c.diffusion_steps) == (
-                "maxentdp",
-                "ddim",
-                "exact",
-                "tanh",
-                10,
-            )
+            got = (c.algo, c.sampler, c.logprob_rule, c.squash, c.diffusion_steps)
+            assert got == ("maxentdp", "ddim", "exact", "tanh", 10)
             assert c.auto_alpha == ("auto-alpha" in t.variant) and c.rnd == t.variant.endswith("rnd")
