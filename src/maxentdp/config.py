@@ -98,6 +98,7 @@ PRESETS = {
     # batch-renormalised critics, no target networks, learning rates 1e-3, Adam beta1 0.5, policy delay 3)
     # with lite's estimators, warm-up and evaluation; measured in benchmarks/RESULTS.md ("crossq").
     "crossq": dict(
+        _LITE,
         critic_style="crossq",
         critic_hidden=(1024, 1024),
         critic_lr=1e-3,
@@ -106,13 +107,6 @@ PRESETS = {
         critic_beta1=0.5,
         actor_beta1=0.5,
         policy_delay=3,
-        start_steps=5_000,
-        qne_candidates=32,
-        logprob_samples=2,
-        logprob_steps=10,
-        logprob_rule="midpoint",
-        eval_every=5_000,
-        checkpoint_every=5_000,
     ),
     "fast": dict(
         updates_per_step=2,
