@@ -69,6 +69,7 @@ nav:
   - Results:
       - Overview: results/index.md
       - MuJoCo at 100k steps: results/mujoco-100k.md
+      - MuJoCo with the exact density: results/mujoco-100k-exact.md
       - The quickstart and the fast preset: results/fast-preset.md
       - The lite preset's estimators: results/fidelity.md
       - How narrow QNE makes a policy: results/qne-floor.md

@@ -9,6 +9,11 @@
 #     tables) from the result; the whole report is left in OUT.
 #
 #   bash benchmarks/mujoco100k_record.sh RUNS_DIR [OUT]        # OUT defaults to report-100k/
+#   STUDY=mujoco-100k-exact bash benchmarks/mujoco100k_record.sh RUNS_DIR report-exact/
+#
+# STUDY (default mujoco-100k) names the experiment: its trials are RUNS_DIR/STUDY/ (mujoco-100k also takes
+# RUNS_DIR/mujoco-100k-causes/), its files benchmarks/data/STUDY.csv, STUDY-runs/, STUDY-fig1.png and
+# STUDY-summary.md, and its page docs/results/STUDY.md.
 #
 # Run it from the repository root. It only adds: a finished trial's files replace an older copy of the same
 # trial, and a trial in the record but not in RUNS_DIR keeps its rows (the report counts each task/variant/seed
@@ -17,21 +22,30 @@
 set -euo pipefail
 RUNS="${1:?usage: bash benchmarks/mujoco100k_record.sh RUNS_DIR [OUT]}"
 OUT="${2:-report-100k}"
-ARCHIVE=benchmarks/data/mujoco-100k-runs
-RECORD=benchmarks/data/mujoco-100k.csv
-if [ ! -d "$RUNS/mujoco-100k" ]; then
-  echo "error: $RUNS/mujoco-100k not found: RUNS_DIR is the --runs-dir the study's sweep was run with." >&2
+STUDY="${STUDY:-mujoco-100k}"
+ARCHIVE="benchmarks/data/$STUDY-runs"
+RECORD="benchmarks/data/$STUDY.csv"
+FIGURE="benchmarks/data/$STUDY-fig1.png"
+SUMMARY="benchmarks/data/$STUDY-summary.md"
+if [ "$STUDY" = mujoco-100k ]; then TRIALS="mujoco-100k mujoco-100k-causes"; else TRIALS="$STUDY"; fi
+if [ ! -d "$RUNS/$STUDY" ]; then
+  echo "error: $RUNS/$STUDY not found: RUNS_DIR is the --runs-dir the study's sweep was run with." >&2
   exit 2
 fi
-python - "$RUNS" "$ARCHIVE" <<'PYEOF'
+if [ ! -f "$RECORD" ]; then
+  echo "error: $RECORD not found: run this from the repository root, with STUDY naming a study that has a record." >&2
+  exit 2
+fi
+python - "$RUNS" "$ARCHIVE" $TRIALS <<'PYEOF'
 import json, shutil, sys
 from pathlib import Path
 
 from maxentdp import rundir
-from maxentdp.logger import EVAL_COLUMNS
+from maxentdp.metric_names import EVAL_COLUMNS
 
 runs, archive = Path(sys.argv[1]), Path(sys.argv[2])
-for trial_file in sorted(runs.glob("mujoco-100k*/*/*/seed*/trial.json")):
+trial_files = (f for study in sys.argv[3:] for f in runs.glob(f"{study}/*/*/seed*/trial.json"))
+for trial_file in sorted(trial_files):
     src, trial = trial_file.parent, json.loads(trial_file.read_text())
     steps, returns = rundir.read_metrics(src).get(EVAL_COLUMNS[0], ([], []))
     if not len(steps) or int(steps[-1]) < trial["steps"]:
@@ -42,26 +56,26 @@ for trial_file in sorted(runs.glob("mujoco-100k*/*/*/seed*/trial.json")):
         shutil.copy2(src / name, dst / name)
     print(f"archived {src.relative_to(runs)} (final evaluation {float(returns[-1]):.1f}) in {dst}")
 PYEOF
+mkdir -p "$ARCHIVE"
 maxentdp report "$ARCHIVE" --evaluations "$RECORD" --out "$OUT" \
   --threshold Hopper-v5=1000 --threshold HalfCheetah-v5=3000
 cp "$OUT/evaluations.csv" "$RECORD"
-cp "$OUT/fig1_learning_curves.png" benchmarks/data/mujoco-100k-fig1.png
+cp "$OUT/fig1_learning_curves.png" "$FIGURE"
 # The study's standing summary, rewritten whole each time (the dated sections of RESULTS.md keep each day's reading).
-SUMMARY=benchmarks/data/mujoco-100k-summary.md
 N_EVALS=$(($(wc -l < "$RECORD") - 1))
 {
-  echo "# mujoco-100k: where the study stands"
+  echo "# $STUDY: where the study stands"
   echo
   echo "Written by \`bash benchmarks/mujoco100k_record.sh\` on $(date -u '+%F %H:%M') UTC from the record"
-  echo "(\`mujoco-100k.csv\`, $N_EVALS evaluations) and the archived run files (\`mujoco-100k-runs/\`):"
+  echo "(\`$STUDY.csv\`, $N_EVALS evaluations) and the archived run files (\`$STUDY-runs/\`):"
   echo "\`maxentdp report\`'s tables, unedited. What they mean, the causes of the missed targets and the time to"
-  echo "return with per-step times measured alone: [docs/results/mujoco-100k.md](../../docs/results/mujoco-100k.md)."
+  echo "return with per-step times measured alone: [docs/results/$STUDY.md](../../docs/results/$STUDY.md)."
   echo
   cat "$OUT/table1.md"
   echo
   cat "$OUT/steps_to_return.md"
   echo
-  echo "![learning curves](mujoco-100k-fig1.png)"
+  echo "![learning curves]($STUDY-fig1.png)"
 } > "$SUMMARY"
-echo "record: $N_EVALS evaluations in $RECORD; figure benchmarks/data/mujoco-100k-fig1.png;" \
+echo "record: $N_EVALS evaluations in $RECORD; figure $FIGURE;" \
   "summary $SUMMARY; report in $OUT/"
