@@ -1,10 +1,12 @@
 """The faithful configurations compute what they computed when their records were made.
 
 ``tests/fixtures/behaviour/`` holds the ``metrics.csv`` of three short Pendulum-v1 runs (``paper``, ``lite`` and
-``lite`` with ``--algo sac``) and the machine and JAX version that wrote them. Every new option is opt-in, so these
-runs must come out byte for byte the same. XLA compiles for the CPU it runs on, so on another CPU model or JAX
-version the floats may differ in their last bits: there every text cell must still match and every number agree
-to 1e-3 relative.
+``lite`` with ``--algo sac``) and the machine and JAX version that wrote them; each subfolder holds the same three
+runs recorded on another machine by the same code (the commit that added the fixtures), with the machine's vector
+instruction sets. Every new option is opt-in, so on a machine that has a recording these runs must come out byte
+for byte the same. XLA compiles for the CPU it runs on, so the floats of another CPU differ in their last bits —
+the CPU's name is not enough to tell: two "AMD EPYC" VMs, one with AVX-512, give different bits. On a machine with
+no recording every text cell must still match and every number agree to 1e-3 relative with the first recording.
 """
 
 from __future__ import annotations
@@ -38,9 +40,47 @@ CASES = {
 DROPPED = {"sac": ["train/qne_weight_max"]}
 
 
+#: The vector instruction sets XLA's CPU code generation depends on (the ``flags`` of /proc/cpuinfo).
+ISA = (
+    "sse4_2",
+    "avx",
+    "avx2",
+    "fma",
+    "f16c",
+    "avx512f",
+    "avx512bw",
+    "avx512vl",
+    "avx512_bf16",
+    "avx512_vnni",
+    "amx_tile",
+    "amx_bf16",
+)
+
+
 def machine() -> dict:
-    cpu = next((ln.split(":", 1)[1].strip() for ln in _cpuinfo() if ln.startswith("model name")), "")
-    return {"cpu": cpu, "machine": platform.machine(), "jax": jax.__version__, "jaxlib": jaxlib.__version__}
+    lines = _cpuinfo()
+    cpu = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "")
+    flags = set(next((ln.split(":", 1)[1].split() for ln in lines if ln.startswith("flags")), []))
+    return {
+        "cpu": cpu,
+        "machine": platform.machine(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "isa": [f for f in ISA if f in flags],
+    }
+
+
+def recording(here: dict) -> Path | None:
+    """The fixture folder recorded on this machine: one whose machine names the same instruction sets, else the
+    first recording if its machine (which names none) agrees with this one on what it does name; None if neither."""
+    folders = [FIXTURES, *sorted(d for d in FIXTURES.iterdir() if d.is_dir())]
+    recorded = {d: json.loads((d / "recorded.json").read_text())["machine"] for d in folders}
+    for d, m in recorded.items():
+        if m == here:
+            return d
+    first = recorded[FIXTURES]
+    legacy = "isa" not in first and all(here.get(k) == v for k, v in first.items())
+    return FIXTURES if legacy else None
 
 
 def _cpuinfo() -> list[str]:
@@ -74,14 +114,14 @@ def _close(a: str, b: str) -> bool:
 def test_faithful_configurations_reproduce_their_recorded_metrics(name, tmp_path):
     run = tmp_path / name
     assert cli.main(["train", *COMMON, *CASES[name], "--run-dir", str(run)]) == 0
-    got, want = (run / "metrics.csv").read_text(), (FIXTURES / f"{name}.metrics.csv").read_text()
-    recorded = json.loads((FIXTURES / "recorded.json").read_text())
+    here = recording(machine())
+    got, want = (run / "metrics.csv").read_text(), ((here or FIXTURES) / f"{name}.metrics.csv").read_text()
     rec = _rows(want)
     for c in DROPPED.get(name, []):  # dropped only because it never said anything: empty or 0 in every row
         assert {float(r[rec[0].index(c)] or 0) for r in rec[1:]} <= {0.0}
     g, w = _rows(got), _without(rec, DROPPED.get(name, []))
-    if machine() == recorded["machine"]:
-        assert g == w, f"{name}: metrics.csv differs from the recorded one on the machine that recorded it"
+    if here is not None:
+        assert g == w, f"{name}: metrics.csv differs from the one recorded on this machine ({here})"
         return
     assert g[0] == w[0] and len(g) == len(w)
     bad = [
