@@ -22,7 +22,7 @@ import jax
 import jaxlib
 import pytest
 
-from maxentdp import cli
+from maxentdp import cli, provenance
 
 FIXTURES = Path(__file__).parent / "fixtures" / "behaviour"
 COMMON = ["--env", "Pendulum-v1", "--batch-size", "32", "--eval-episodes", "1", "--seed", "3"]
@@ -40,33 +40,13 @@ CASES = {
 DROPPED = {"sac": ["train/qne_weight_max"]}
 
 
-#: The vector instruction sets XLA's CPU code generation depends on (the ``flags`` of /proc/cpuinfo).
-ISA = (
-    "sse4_2",
-    "avx",
-    "avx2",
-    "fma",
-    "f16c",
-    "avx512f",
-    "avx512bw",
-    "avx512vl",
-    "avx512_bf16",
-    "avx512_vnni",
-    "amx_tile",
-    "amx_bf16",
-)
-
-
 def machine() -> dict:
-    lines = _cpuinfo()
-    cpu = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "")
-    flags = set(next((ln.split(":", 1)[1].split() for ln in lines if ln.startswith("flags")), []))
     return {
-        "cpu": cpu,
+        "cpu": provenance.cpu_model(),
         "machine": platform.machine(),
         "jax": jax.__version__,
         "jaxlib": jaxlib.__version__,
-        "isa": [f for f in ISA if f in flags],
+        "isa": provenance.cpu_isa(),
     }
 
 
@@ -81,13 +61,6 @@ def recording(here: dict) -> Path | None:
     first = recorded[FIXTURES]
     legacy = "isa" not in first and all(here.get(k) == v for k, v in first.items())
     return FIXTURES if legacy else None
-
-
-def _cpuinfo() -> list[str]:
-    try:
-        return Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        return []
 
 
 def _rows(text: str) -> list[list[str]]:

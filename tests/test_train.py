@@ -11,6 +11,7 @@ import pytest
 
 from conftest import TINY, tb_events
 from maxentdp import checkpoint as ckpt
+from maxentdp import provenance
 from maxentdp.config import make_config
 from maxentdp.errors import RunDirError
 from maxentdp.trainer import resume, train
@@ -56,6 +57,7 @@ def test_run_dir_contents_and_metrics(tmp_path):
     assert info["packages"]["jax"] == version("jax") and info["packages"]["mujoco"] == version("mujoco")
     assert info["machine"]["cpu"] and info["machine"]["jax_backend"] == jax.default_backend()
     assert info["machine"]["xla_flags"] == os.environ.get("XLA_FLAGS", "")
+    assert info["machine"]["cpu_isa"] == provenance.cpu_isa() and set(provenance.cpu_isa()) <= set(provenance.ISA)
     rows = list(csv.DictReader(open(rd / "metrics.csv")))
     steps = [int(r["step"]) for r in rows]
     assert steps == sorted(steps)

@@ -58,6 +58,24 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+#: The vector instruction sets XLA's CPU code generation depends on (``flags`` of ``/proc/cpuinfo``): two
+#: processors with the same name can differ in them, and then in a run's last bits (docs/results/fast-preset.md).
+ISA = (
+    *("sse4_2", "avx", "avx2", "fma", "f16c"),
+    *("avx512f", "avx512bw", "avx512vl", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16"),
+)
+
+
+def cpu_isa() -> list[str]:
+    """Which of :data:`ISA` the processor has, in that order (empty where ``/proc/cpuinfo`` cannot be read)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((set(line.split(":", 1)[1].split()) for line in f if line.startswith("flags")), set())
+    except OSError:
+        return []
+    return [name for name in ISA if name in flags]
+
+
 def machine() -> dict:
     """The host and the JAX devices a run computes on."""
     devices = jax.devices()
@@ -65,6 +83,7 @@ def machine() -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "cpu": cpu_model(),
+        "cpu_isa": cpu_isa(),
         "cpu_count": _cpu_count(),
         # XLA's thread pools set the order of its reductions, so a seed reproduces a run only with the same flags
         # (`maxentdp sweep --pin` sets them; docs/reliability.md)
