@@ -9,8 +9,8 @@ actor update (docs/algorithm.md §5: QNE with the checkpoint's *target* critics,
 uniformly from the checkpoint's replay buffer, batch = the run's; Adam continued from the checkpoint's moments and
 learning-rate schedule) once for each K of ``--K`` and each actor target of ``--targets`` (default: the run's own;
 ``qne-mix`` is QNE with a mixture proposal, docs/algorithm.md §5b; ``idem`` once for each ``--grad-shares`` value,
-its blend with QNE, §5), at the temperature ``--alpha`` (default: the
-checkpoint's α).
+its blend with QNE, and each ``--grad-bounds`` value, its bound around QNE's target, §5), at the temperature
+``--alpha`` (default: the checkpoint's α).
 Every ``--every`` updates it measures the entropy of the policy's sampled actions at ``--states`` fixed states
 (``--samples`` actions each, the run's sampler) by the marginal histogram sum of
 ``fidelity.sample_entropy`` — an upper bound of the entropy that does not use log π (benchmarks/fidelity.py,
@@ -87,6 +87,11 @@ def main() -> None:
         default=None,
         help="comma-separated --grad-share-schedule values of idem, constant and/or signal (default: the run's)",
     )
+    p.add_argument(
+        "--grad-bounds",
+        default=None,
+        help="comma-separated --grad-bound values of idem, 'none' for unbounded (default: the run's)",
+    )
     p.add_argument("--clip-target", action="store_true", help="--clip-target for every target (docs/algorithm.md §5)")
     p.add_argument(
         "--actions",
@@ -126,18 +131,22 @@ def main() -> None:
     widths = [float(w) for w in a.mix_widths.split(",")] if a.mix_widths else [cfg.qne_mix_width]
     shares = [float(x) for x in a.grad_shares.split(",")] if a.grad_shares else [cfg.grad_share]
     schedules = a.share_schedules.split(",") if a.share_schedules else [cfg.grad_share_schedule]
+    bounds = (
+        [None if x == "none" else float(x) for x in a.grad_bounds.split(",")] if a.grad_bounds else [cfg.grad_bound]
+    )
     runs = [
-        (t, k, w, g, sc)
+        (t, k, w, g, sc, gb)
         for t in targets
         for k in ks
         for w in (widths if t == "qne-mix" else [cfg.qne_mix_width])
         for g in (shares if t == "idem" else [cfg.grad_share])
         for sc in (schedules if t == "idem" else [cfg.grad_share_schedule])
+        for gb in (bounds if t == "idem" else [cfg.grad_bound])
     ]
-    for target, K, width, share, schedule in runs:
+    for target, K, width, share, schedule, bound in runs:
         clip = a.clip_target or cfg.clip_target
         over = dict(qne_candidates=K, actor_target=target, qne_mix_width=width, clip_target=clip, grad_share=share)
-        over["grad_share_schedule"] = schedule
+        over.update(grad_share_schedule=schedule, grad_bound=bound)
         agent = Learner(dataclasses.replace(cfg, **over), obs_dim, act_dim)
         step = make_step(agent.policy, agent.actor_tx, st, O, A, alpha, cfg.batch_size, a.actions)
 
@@ -154,7 +163,8 @@ def main() -> None:
                 curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max})
                 print(
                     f"  {target}{f' width {width:g}' if target == 'qne-mix' else ''}"
-                    f"{f' share {share:g} {schedule}' if target == 'idem' else ''} K={K:5d} after {u:6d} updates: "
+                    f"{f' share {share:g} {schedule} bound {bound}' if target == 'idem' else ''} K={K:5d} "
+                    f"after {u:6d} updates: "
                     f"sampled entropy {h:7.3f} +- {se:.3f} | "
                     f"largest QNE weight {w_max:.3f} | {time.perf_counter() - t0:.0f} s",
                     flush=True,
@@ -166,6 +176,7 @@ def main() -> None:
                 "mix_width": width,
                 "grad_share": share,
                 "grad_share_schedule": schedule,
+                "grad_bound": bound,
                 "curve": curve,
             }
         )

@@ -80,3 +80,64 @@ def test_grad_share_is_a_share():
     validate(make_config("lite", actor_target="idem", grad_share=0.0))
     with pytest.raises(ConfigError, match="grad-share"):
         validate(make_config("lite", actor_target="idem", grad_share=1.5))
+
+
+def test_bound_target_by_hand():
+    """--grad-bound c: eps*_QNE + clip(eps*_grad - eps*_QNE, -c, c), one number at a time."""
+    qne = jnp.array([[0.5, -1.0, 0.0]])
+    grad = jnp.array([[3.0, -1.2, -0.7]])
+    np.testing.assert_allclose(dfn.bound_target(qne, grad, 0.5), [[1.0, -1.2, -0.5]], rtol=1e-6)
+    np.testing.assert_allclose(dfn.bound_target(qne, grad, 10.0), grad, rtol=1e-6)
+
+
+@pytest.mark.parametrize("t", [0.02, 0.05, 0.1])
+def test_the_bounded_target_keeps_idem_s_accuracy_where_the_two_agree(t):
+    """Both targets estimate the same posterior noise, so where they agree within c the bound changes nothing:
+    the bounded target is as close to the exact posterior noise of the two-mode policy as iDEM's."""
+    qne, idem, exact = two_mode_targets(t)
+    bounded = dfn.bound_target(qne, idem, 0.5)
+    median, mean = errors(bounded, exact)
+    assert median < 0.03 and mean < 0.06, (median, mean)
+
+
+def test_the_bound_cuts_idem_s_error_at_high_noise():
+    """At t = 0.3 iDEM's Monte-Carlo error is several times QNE's; held within 0.05 of QNE's target its error
+    is at most QNE's plus the bound, and below iDEM's own."""
+    qne, idem, exact = two_mode_targets(0.3)
+    e_qne, e_idem = errors(qne, exact)[1], errors(idem, exact)[1]
+    e_bound = errors(dfn.bound_target(qne, idem, 0.05), exact)[1]
+    assert e_bound <= e_qne + 0.05 + 1e-6 and e_bound < e_idem, (e_bound, e_qne, e_idem)
+
+
+def test_the_policy_bounds_the_gradient_target_around_qne_s():
+    """Through the policy's actor target, with the same keys: --grad-bound c gives QNE's target plus iDEM's
+    difference from it clipped to +-c per dimension; a bound no difference reaches gives iDEM itself."""
+
+    def target(**options):
+        agent, st, obs, k = tiny_pendulum_learner(**options)
+        act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (obs.shape[0], agent.act_dim)))
+        a_t, ab, _ = dfn.noise_actions(jax.random.PRNGKey(3), act)
+        return agent.policy.actor_target(st.critic_target, obs, a_t, ab, 0.05, jax.random.PRNGKey(4), None)[0]
+
+    qne, idem = target(actor_target="qne"), target(actor_target="idem")
+    c = 0.5 * float(jnp.max(jnp.abs(idem - qne)))  # half the largest difference: some entries are clipped
+    assert c > 1e-3
+    bounded = target(actor_target="idem", grad_bound=c)
+    np.testing.assert_allclose(bounded, qne + jnp.clip(idem - qne, -c, c), rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(bounded - qne))) <= c * (1 + 1e-5)
+    np.testing.assert_allclose(target(actor_target="idem", grad_bound=1e6), idem, rtol=1e-6, atol=1e-7)
+    # with a share, the bound applies to the blend
+    blend = target(actor_target="idem", grad_share=0.3)
+    np.testing.assert_allclose(
+        target(actor_target="idem", grad_share=0.3, grad_bound=c),
+        qne + jnp.clip(blend - qne, -c, c),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+
+
+def test_grad_bound_is_positive():
+    validate(make_config("lite", actor_target="idem", grad_bound=1.0))
+    for bad in (0.0, -1.0):
+        with pytest.raises(ConfigError, match="grad-bound"):
+            validate(make_config("lite", actor_target="idem", grad_bound=bad))

@@ -391,6 +391,15 @@ def blend_targets(eps_qne, eps_idem, share: float):
     return (1.0 - share) * eps_qne + share * eps_idem
 
 
+def bound_target(eps_qne, eps_grad, c: float):
+    """``--grad-bound c``: the gradient target held within c of QNE's per dimension, ``eps_qne + clip(eps_grad -
+    eps_qne, -c, c)``. In the implied posterior mean (a_t - sqrt(1-ab) eps*)/sqrt(ab) (Tweedie) this is a move of
+    at most c * sqrt(1-ab)/sqrt(ab) from QNE's, c times the spread of the candidates QNE draws around
+    a_t/sqrt(ab): a trust region around a target anchored at the noised replay actions, whatever the size of
+    grad Q/alpha. Where the two targets agree within c (as both are consistent in K) nothing changes."""
+    return eps_qne + jnp.clip(eps_grad - eps_qne, -c, c)
+
+
 # ------------------------------------------------------------------------------------------------
 # Squashing by tanh (--squash tanh; docs/algorithm.md §6c)
 # ------------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ The equations each one sets are in docs/algorithm.md §3, §5 and §6.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 from ..options import HIDDEN_SIZES, POSITIVE, integer, number, option
 
@@ -52,6 +53,15 @@ class DiffusionOptions:
         "noise is small and its Monte-Carlo error too, QNE's where it is large; docs/algorithm.md §5).",
         GROUP,
         choices=("constant", "signal"),
+    )
+    grad_bound: Optional[float] = option(
+        None,
+        "With --actor-target idem: the most the gradient part may move eps* away from QNE's target of the same "
+        "candidates, per action dimension, in units of the unit-variance noise (c: eps* = eps*_QNE + clip(eps*_idem "
+        "- eps*_QNE, -c, c), a move of the implied posterior mean by at most c of the candidates' spread; "
+        "docs/algorithm.md §5). Default: unbounded.",
+        GROUP,
+        number(0, lo_open=True, what="the bound", fix="For example 1, or leave it out for no bound."),
     )
     clip_target: bool = option(
         False,

@@ -168,15 +168,16 @@ class DiffusionPolicy:
             eps_star, w = dfn.mixture_qne_target(qk, eps_k, log_corr, alpha)
         if o.actor_target == "idem":  # the candidates' scores (in u with --squash tanh)
             gk, temperature = self._score(lambda a: q_cand(h, a).sum(), x0, alpha)
-            eps_idem = dfn.idem_target(gk, w, ab, temperature)
+            eps_grad = dfn.idem_target(gk, w, ab, temperature)
             # --grad-share: a convex blend with QNE's target of the same candidates (1, constant: iDEM alone,
             # exactly); --grad-share-schedule signal scales the share by alpha_bar_t of each sample
             if o.grad_share_schedule == "signal":
-                eps_star = dfn.blend_targets(eps_star, eps_idem, o.grad_share * ab)
-            elif o.grad_share == 1.0:
-                eps_star = eps_idem
-            else:
-                eps_star = dfn.blend_targets(eps_star, eps_idem, o.grad_share)
+                eps_grad = dfn.blend_targets(eps_star, eps_grad, o.grad_share * ab)
+            elif o.grad_share != 1.0:
+                eps_grad = dfn.blend_targets(eps_star, eps_grad, o.grad_share)
+            if o.grad_bound is not None:  # --grad-bound: held within c of QNE's target, per dimension
+                eps_grad = dfn.bound_target(eps_star, eps_grad, o.grad_bound)
+            eps_star = eps_grad
         if o.clip_target:  # the implied posterior mean held in the box (with --squash tanh: the candidates' range)
             eps_star = dfn.clip_target_to_box(eps_star, a_t, ab, self.box)
         return jax.lax.stop_gradient(eps_star), {"w_max": w.max(axis=-1).mean()}
