@@ -27,6 +27,14 @@ def two_mode_targets(t, K=20000, B=64):
     return qne, dfn.idem_target(grad, w, ab, ALPHA), two_mode_posterior_noise(a_t, ab, MODES, SIG)[0]
 
 
+def target(**options):
+    """The policy's actor target eps* of a tiny Pendulum learner with ``options``, on fixed noised actions and keys."""
+    agent, st, obs, k = tiny_pendulum_learner(**options)
+    act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (obs.shape[0], agent.act_dim)))
+    a_t, ab, _ = dfn.noise_actions(jax.random.PRNGKey(3), act)
+    return agent.policy.actor_target(st.critic_target, obs, a_t, ab, 0.05, jax.random.PRNGKey(4), None)[0]
+
+
 def errors(est, exact):
     err = np.abs(np.asarray(est - exact))
     return float(np.median(err)), float(np.mean(err))
@@ -56,12 +64,6 @@ def test_idem_s_error_grows_with_the_noise_level_and_the_blend_halves_it():
 def test_the_policy_blends_the_two_targets_of_the_same_candidates():
     """Through the policy's actor target, with the same keys: --grad-share s gives (1 - s) QNE + s iDEM, each as its
     own --actor-target computes it; --grad-share 1 is iDEM itself."""
-
-    def target(**options):
-        agent, st, obs, k = tiny_pendulum_learner(**options)
-        act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (obs.shape[0], agent.act_dim)))
-        a_t, ab, _ = dfn.noise_actions(jax.random.PRNGKey(3), act)
-        return agent.policy.actor_target(st.critic_target, obs, a_t, ab, 0.05, jax.random.PRNGKey(4), None)[0]
 
     qne, idem = target(actor_target="qne"), target(actor_target="idem")
     assert float(jnp.max(jnp.abs(qne - idem))) > 1e-3  # the two targets differ, so the blend is a real test
@@ -112,12 +114,6 @@ def test_the_bound_cuts_idem_s_error_at_high_noise():
 def test_the_policy_bounds_the_gradient_target_around_qne_s():
     """Through the policy's actor target, with the same keys: --grad-bound c gives QNE's target plus iDEM's
     difference from it clipped to +-c per dimension; a bound no difference reaches gives iDEM itself."""
-
-    def target(**options):
-        agent, st, obs, k = tiny_pendulum_learner(**options)
-        act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (obs.shape[0], agent.act_dim)))
-        a_t, ab, _ = dfn.noise_actions(jax.random.PRNGKey(3), act)
-        return agent.policy.actor_target(st.critic_target, obs, a_t, ab, 0.05, jax.random.PRNGKey(4), None)[0]
 
     qne, idem = target(actor_target="qne"), target(actor_target="idem")
     c = 0.5 * float(jnp.max(jnp.abs(idem - qne)))  # half the largest difference: some entries are clipped
