@@ -46,16 +46,19 @@ def package_versions() -> dict[str, str | None]:
     return versions
 
 
-def cpu_model() -> str:
-    """The processor's name: ``model name`` of ``/proc/cpuinfo`` on Linux, else what :mod:`platform` knows."""
+def _cpuinfo(field: str) -> str | None:
+    """The value of the first ``field`` line of ``/proc/cpuinfo`` (None where there is none or it cannot be read)."""
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith(field)), None)
     except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
+        return None
+
+
+def cpu_model() -> str:
+    """The processor's name: ``model name`` of ``/proc/cpuinfo`` on Linux, else what :mod:`platform` knows."""
+    name = _cpuinfo("model name")
+    return name if name is not None else platform.processor() or platform.machine() or "unknown"
 
 
 #: The vector instruction sets XLA's CPU code generation depends on (``flags`` of ``/proc/cpuinfo``): two
@@ -68,11 +71,7 @@ ISA = (
 
 def cpu_isa() -> list[str]:
     """Which of :data:`ISA` the processor has, in that order (empty where ``/proc/cpuinfo`` cannot be read)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((set(line.split(":", 1)[1].split()) for line in f if line.startswith("flags")), set())
-    except OSError:
-        return []
+    flags = set((_cpuinfo("flags") or "").split())
     return [name for name in ISA if name in flags]
 
 
