@@ -467,6 +467,8 @@ class Fidelity:
             "kl_se": se(kl),
             # how much lower the policy's actions score than the Boltzmann policy's average, in units of Q
             "q_gap_mean": float(self.alpha * np.mean(mean_q - q_pi)),
+            # E_p[Q] itself, the mean over states (benchmarks/qne_floor.py's mean Q of sampled actions reads against it)
+            "target_mean_q": float(self.alpha * np.mean(mean_q)),
             # ... and how much better than uniform actions exp(Q/alpha) scores: the scale the gap is read against
             "q_gap_uniform_mean": float(self.alpha * np.mean(mean_q - mean_q_u)),
             "uniform_entropy": float(self.act_dim * np.log(2.0)),
@@ -741,7 +743,8 @@ def _print_target(t: dict) -> None:
     )
     print(
         f"  KL(pi || exp(Q/alpha)/Z) {t['kl_mean']:.3f} +- {t['kl_se']:.3f} nats | "
-        f"E_p[Q] - Q(s, a~pi): {t['q_gap_mean']:.3f} (E_p[Q] - E_uniform[Q]: {t['q_gap_uniform_mean']:.3f})",
+        f"E_p[Q] - Q(s, a~pi): {t['q_gap_mean']:.3f} (E_p[Q] - E_uniform[Q]: {t['q_gap_uniform_mean']:.3f}; "
+        f"E_p[Q] {t['target_mean_q']:.3f})",
         flush=True,
     )
 

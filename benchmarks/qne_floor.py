@@ -14,7 +14,8 @@ its blend with QNE, and each ``--grad-bounds`` value, its bound around QNE's tar
 Every ``--every`` updates it measures the entropy of the policy's sampled actions at ``--states`` fixed states
 (``--samples`` actions each, the run's sampler) by the marginal histogram sum of
 ``fidelity.sample_entropy`` — an upper bound of the entropy that does not use log π (benchmarks/fidelity.py,
-measurement 4) — and the mean largest QNE weight of the last updates.
+measurement 4) — the mean Q of those actions (the min of the target critics, the Q of QNE's weights), and the mean
+largest QNE weight of the last updates.
 
 What it says: if the sampled entropy stops falling at a level that depends on K, the number of candidates sets
 how concentrated QNE can make the policy for these critics (at α -> 0, ε* is the noise of the best of K candidates
@@ -36,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from maxentdp import networks as nets
 from maxentdp.learner import Learner
 from maxentdp.rundir import read_run_config
 
@@ -43,14 +45,29 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fidelity import load_checkpoint, recent_indices, sample_entropy, standard_error  # noqa: E402
 
 
-def sampled_entropy(sample, actor, obs, samples: int, seed: int) -> tuple[float, float]:
+def make_q(agent, critic):
+    """Q of actions at one state by the rule QNE's weights use (the min of the target critics ``critic``), jitted:
+    (obs (S,), actions (n, d)) -> (n,)."""
+    key = jax.random.PRNGKey(0)  # the ensemble rule's subset (all critics at the defaults: their min)
+
+    @jax.jit
+    def q(obs, a):
+        h = nets.critic_obs_features(critic, obs[None])  # (E, 1, H)
+        return agent.q_reduce(nets.critic_head(critic, h, a, agent.loop_critics), key)
+
+    return q
+
+
+def sampled_entropy(sample, actor, obs, samples: int, seed: int, q=None) -> tuple[float, float, float]:
     """Mean and standard error over states of the marginal-sum entropy bound of ``samples`` actions drawn by
-    ``sample`` (a jitted ``policy.sample``: (actor, obs, key) -> actions)."""
-    h = []
+    ``sample`` (a jitted ``policy.sample``: (actor, obs, key) -> actions), and the mean over states of the sampled
+    actions' mean Q by ``q`` (``make_q``; nan without it)."""
+    h, qs = [], []
     for i in range(obs.shape[0]):
         a = sample(actor, jnp.broadcast_to(obs[i], (samples, obs.shape[1])), jax.random.PRNGKey(seed + i))
         h.append(sample_entropy(np.asarray(a))[0])
-    return float(np.mean(h)), standard_error(h)
+        qs.append(float(jnp.mean(q(obs[i], a))) if q is not None else float("nan"))
+    return float(np.mean(h)), standard_error(h), float(np.mean(qs))
 
 
 def make_step(pol, tx, st, O, A, alpha: float, batch: int, actions: str = "replay"):
@@ -119,11 +136,12 @@ def main() -> None:
     test_obs = O[recent_indices(O.shape[0], a.states, a.recent, a.seed)]
     # the sampler does not depend on K: compiled once and used for every measurement
     sample = jax.jit(base.policy.sample)
-    h0, se0 = sampled_entropy(sample, st.actor, test_obs, a.samples, 1000 * a.seed)
+    q = make_q(base, st.critic_target)
+    h0, se0, q0 = sampled_entropy(sample, st.actor, test_obs, a.samples, 1000 * a.seed, q)
     print(
         f"run {a.run_dir} | {cfg.env} | checkpoint step {meta.step} | alpha {alpha:.4g} | batch {cfg.batch_size} | "
         f"{test_obs.shape[0]} states x {a.samples} actions | sampled entropy at the checkpoint {h0:.3f} +- {se0:.3f} "
-        f"(uniform {act_dim * np.log(2):.3f})",
+        f"(uniform {act_dim * np.log(2):.3f}) | mean Q of the sampled actions {q0:.3f}",
         flush=True,
     )
     rows = []
@@ -158,15 +176,15 @@ def main() -> None:
             actor, opt, wm = step(actor, opt, k)
             w.append(wm)
             if u % a.every == 0 or u == a.updates:
-                h, se = sampled_entropy(sample, actor, test_obs, a.samples, 1000 * a.seed)
+                h, se, qm = sampled_entropy(sample, actor, test_obs, a.samples, 1000 * a.seed, q)
                 w_max = float(np.mean(np.asarray(w[-min(len(w), 200) :])))
-                curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max})
+                curve.append({"updates": u, "entropy": h, "entropy_se": se, "w_max": w_max, "mean_q": qm})
                 print(
                     f"  {target}{f' width {width:g}' if target == 'qne-mix' else ''}"
                     f"{f' share {share:g} {schedule} bound {bound}' if target == 'idem' else ''} K={K:5d} "
                     f"after {u:6d} updates: "
                     f"sampled entropy {h:7.3f} +- {se:.3f} | "
-                    f"largest QNE weight {w_max:.3f} | {time.perf_counter() - t0:.0f} s",
+                    f"largest QNE weight {w_max:.3f} | mean Q {qm:.3f} | {time.perf_counter() - t0:.0f} s",
                     flush=True,
                 )
         rows.append(
@@ -190,6 +208,7 @@ def main() -> None:
             "samples": a.samples,
             "start_entropy": h0,
             "start_entropy_se": se0,
+            "start_mean_q": q0,
             "uniform_entropy": float(act_dim * np.log(2.0)),
             "rows": rows,
         }

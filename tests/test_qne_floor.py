@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import import_benchmark
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = str(ROOT / "benchmarks" / "qne_floor.py")
 
@@ -35,4 +37,25 @@ def test_qne_floor_runs_on_a_checkpoint(tmp_path):
         for c in r["curve"]:
             assert c["entropy"] <= out["uniform_entropy"] + 1e-9 and np.isfinite(c["entropy_se"])
             assert 1.0 / r["K"] - 1e-6 <= c["w_max"] <= 1.0 + 1e-6
-    assert out["start_entropy"] <= out["uniform_entropy"] + 1e-9
+            assert np.isfinite(c["mean_q"])
+    assert out["start_entropy"] <= out["uniform_entropy"] + 1e-9 and np.isfinite(out["start_mean_q"])
+
+
+def test_make_q_is_the_min_of_the_target_critics():
+    """The mean Q it reports is QNE's: the min over the target critics of Q(s, a), at one state."""
+    import jax
+    import jax.numpy as jnp
+
+    from maxentdp import networks as nets
+    from maxentdp.rundir import read_run_config
+
+    qne_floor = import_benchmark("qne_floor")
+    run = ROOT / "tests" / "fixtures" / "run_v1"
+    cfg = read_run_config(run).resolved()
+    c = qne_floor.load_checkpoint(run, cfg)
+    obs = jnp.asarray(c.host["replay/obs"][:1])[0]
+    a = jax.random.uniform(jax.random.PRNGKey(3), (5, c.act_dim), minval=-1.0, maxval=1.0)
+    got = qne_floor.make_q(c.agent, c.state.critic_target)(obs, a)
+    per_member = nets.critic_apply_factored(c.state.critic_target, jnp.broadcast_to(obs, (5, obs.shape[0])), a)
+    assert per_member.shape[0] >= 2  # twin critics: the min is not a single member's value
+    np.testing.assert_allclose(np.asarray(got), np.asarray(per_member.min(axis=0)), rtol=1e-5, atol=1e-5)
