@@ -1,7 +1,7 @@
 """How narrow QNE with K candidates can make a trained diffusion policy, against fixed critics.
 
     python benchmarks/qne_floor.py --run-dir RUN [--alpha A] [--K 32,128] [--targets qne,qne-mix]
-                                   [--updates 1000] [--json]
+                                   [--sampler-steps 10,50] [--updates 1000] [--json]
 
 A cause measurement that costs minutes where a training run with another K costs hours. From the newest
 checkpoint of ``RUN`` (a `maxentdp` run), the actor alone goes on training for ``--updates`` steps of the run's own
@@ -16,6 +16,9 @@ Every ``--every`` updates it measures the entropy of the policy's sampled action
 ``fidelity.sample_entropy`` — an upper bound of the entropy that does not use log π (benchmarks/fidelity.py,
 measurement 4) — the mean Q of those actions (the min of the target critics, the Q of QNE's weights), and the mean
 largest QNE weight of the last updates.
+
+``--sampler-steps 10,50,200`` first samples the checkpoint's own network with those numbers of sampler steps T
+(``--updates 0``: only that): how much of the width is the sampler's discretisation rather than the trained network.
 
 What it says: if the sampled entropy stops falling at a level that depends on K, the number of candidates sets
 how concentrated QNE can make the policy for these critics (at α -> 0, ε* is the noise of the best of K candidates
@@ -116,7 +119,14 @@ def main() -> None:
         default="replay",
         help="the actions the update noises: the replay's (the run's update) or fresh samples of the policy",
     )
-    p.add_argument("--updates", type=int, default=1000)
+    p.add_argument(
+        "--sampler-steps",
+        default=None,
+        help="comma-separated sampler step counts T at which the checkpoint's own network is also sampled (the "
+        "noise network is conditioned on the log-SNR, so any T samples it): what the sampler's discretisation does "
+        "to the width",
+    )
+    p.add_argument("--updates", type=int, default=1000, help="actor updates per target (0: the checkpoint only)")
     p.add_argument("--every", type=int, default=500, help="measure every this many updates")
     p.add_argument("--states", type=int, default=12)
     p.add_argument("--samples", type=int, default=3000, help="sampled actions per state")
@@ -125,6 +135,12 @@ def main() -> None:
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     ks = [int(k) for k in a.K.split(",")]
+    try:
+        steps = [int(x) for x in a.sampler_steps.split(",")] if a.sampler_steps else []
+    except ValueError:
+        steps = [0]
+    if any(T < 1 for T in steps) or a.updates < 0:
+        raise SystemExit("--sampler-steps takes positive step counts and --updates a count >= 0.")
 
     cfg = read_run_config(a.run_dir).resolved()
     if cfg.algo != "maxentdp":
@@ -144,6 +160,16 @@ def main() -> None:
         f"(uniform {act_dim * np.log(2):.3f}) | mean Q of the sampled actions {q0:.3f}",
         flush=True,
     )
+    by_steps = []
+    for T in steps:
+        other = Learner(dataclasses.replace(cfg, diffusion_steps=T), obs_dim, act_dim)
+        hT, seT, qT = sampled_entropy(jax.jit(other.policy.sample), st.actor, test_obs, a.samples, 1000 * a.seed, q)
+        by_steps.append({"steps": T, "entropy": hT, "entropy_se": seT, "mean_q": qT})
+        print(
+            f"  the checkpoint's network sampled with T = {T:4d} steps: sampled entropy {hT:7.3f} +- {seT:.3f} | "
+            f"mean Q {qT:.3f}",
+            flush=True,
+        )
     rows = []
     targets = a.targets.split(",") if a.targets else [cfg.actor_target]
     widths = [float(w) for w in a.mix_widths.split(",")] if a.mix_widths else [cfg.qne_mix_width]
@@ -161,7 +187,7 @@ def main() -> None:
         for sc in (schedules if t == "idem" else [cfg.grad_share_schedule])
         for gb in (bounds if t == "idem" else [cfg.grad_bound])
     ]
-    for target, K, width, share, schedule, bound in runs:
+    for target, K, width, share, schedule, bound in runs if a.updates > 0 else []:
         clip = a.clip_target or cfg.clip_target
         over = dict(qne_candidates=K, actor_target=target, qne_mix_width=width, clip_target=clip, grad_share=share)
         over.update(grad_share_schedule=schedule, grad_bound=bound)
@@ -209,6 +235,7 @@ def main() -> None:
             "start_entropy": h0,
             "start_entropy_se": se0,
             "start_mean_q": q0,
+            "sampler_steps": by_steps,
             "uniform_entropy": float(act_dim * np.log(2.0)),
             "rows": rows,
         }

@@ -41,6 +41,25 @@ def test_qne_floor_runs_on_a_checkpoint(tmp_path):
     assert out["start_entropy"] <= out["uniform_entropy"] + 1e-9 and np.isfinite(out["start_mean_q"])
 
 
+@pytest.mark.slow
+def test_qne_floor_samples_the_checkpoint_with_other_step_counts(tmp_path):
+    """``--sampler-steps`` with ``--updates 0``: the checkpoint's network at other T, no training; at the run's own T
+    (the fixture's 4) the same actions as the checkpoint's own measurement, so the same numbers."""
+    run = tmp_path / "run"
+    shutil.copytree(ROOT / "tests" / "fixtures" / "run_v1", run)
+    cmd = [sys.executable, SCRIPT, "--run-dir", str(run), "--sampler-steps", "2,4", "--updates", "0"]
+    cmd += ["--states", "2", "--samples", "64", "--recent", "60", "--json"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["rows"] == [] and [r["steps"] for r in out["sampler_steps"]] == [2, 4]
+    two, own = out["sampler_steps"]
+    assert own["entropy"] == out["start_entropy"] and own["mean_q"] == out["start_mean_q"]
+    assert two["entropy"] != own["entropy"] and two["entropy"] <= out["uniform_entropy"] + 1e-9
+    bad = subprocess.run([*cmd[:4], "--sampler-steps", "0"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "--sampler-steps takes positive" in bad.stderr
+
+
 def test_make_q_is_the_min_of_the_target_critics():
     """The mean Q it reports is QNE's: the min over the target critics of Q(s, a), at one state."""
     import jax
