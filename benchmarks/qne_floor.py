@@ -18,7 +18,8 @@ measurement 4) — the mean Q of those actions (the min of the target critics, t
 largest QNE weight of the last updates.
 
 ``--sampler-steps 10,50,200`` first samples the checkpoint's own network with those numbers of sampler steps T
-(``--updates 0``: only that): how much of the width is the sampler's discretisation rather than the trained network.
+(``--updates 0``: only that), by the run's sampler or by each of ``--samplers ddim,heun``: how much of the width is
+the sampler's discretisation rather than the trained network.
 
 What it says: if the sampled entropy stops falling at a level that depends on K, the number of candidates sets
 how concentrated QNE can make the policy for these critics (at α -> 0, ε* is the noise of the best of K candidates
@@ -126,6 +127,12 @@ def main() -> None:
         "noise network is conditioned on the log-SNR, so any T samples it): what the sampler's discretisation does "
         "to the width",
     )
+    p.add_argument(
+        "--samplers",
+        default=None,
+        help="comma-separated samplers (ddim, heun) for --sampler-steps; every sampler at every T (default: the "
+        "run's own)",
+    )
     p.add_argument("--updates", type=int, default=1000, help="actor updates per target (0: the checkpoint only)")
     p.add_argument("--every", type=int, default=500, help="measure every this many updates")
     p.add_argument("--states", type=int, default=12)
@@ -141,6 +148,9 @@ def main() -> None:
         steps = [0]
     if any(T < 1 for T in steps) or a.updates < 0:
         raise SystemExit("--sampler-steps takes positive step counts and --updates a count >= 0.")
+    samplers = a.samplers.split(",") if a.samplers else []
+    if any(x not in ("ddim", "heun", "ddpm") for x in samplers):
+        raise SystemExit(f"--samplers takes ddim, heun or ddpm, comma-separated; got {a.samplers!r}.")
 
     cfg = read_run_config(a.run_dir).resolved()
     if cfg.algo != "maxentdp":
@@ -161,13 +171,13 @@ def main() -> None:
         flush=True,
     )
     by_steps = []
-    for T in steps:
-        other = Learner(dataclasses.replace(cfg, diffusion_steps=T), obs_dim, act_dim)
+    for sampler, T in [(x, T) for x in samplers or [cfg.sampler] for T in steps]:
+        other = Learner(dataclasses.replace(cfg, diffusion_steps=T, sampler=sampler), obs_dim, act_dim)
         hT, seT, qT = sampled_entropy(jax.jit(other.policy.sample), st.actor, test_obs, a.samples, 1000 * a.seed, q)
-        by_steps.append({"steps": T, "entropy": hT, "entropy_se": seT, "mean_q": qT})
+        by_steps.append({"sampler": sampler, "steps": T, "entropy": hT, "entropy_se": seT, "mean_q": qT})
         print(
-            f"  the checkpoint's network sampled with T = {T:4d} steps: sampled entropy {hT:7.3f} +- {seT:.3f} | "
-            f"mean Q {qT:.3f}",
+            f"  the checkpoint's network sampled by {sampler} with T = {T:4d} steps: sampled entropy {hT:7.3f} +- "
+            f"{seT:.3f} | mean Q {qT:.3f}",
             flush=True,
         )
     rows = []

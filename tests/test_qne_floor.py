@@ -49,15 +49,24 @@ def test_qne_floor_samples_the_checkpoint_with_other_step_counts(tmp_path):
     shutil.copytree(ROOT / "tests" / "fixtures" / "run_v1", run)
     cmd = [sys.executable, SCRIPT, "--run-dir", str(run), "--sampler-steps", "2,4", "--updates", "0"]
     cmd += ["--states", "2", "--samples", "64", "--recent", "60", "--json"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    run_kw = dict(capture_output=True, text=True, timeout=600)
+    done = subprocess.run(cmd, **run_kw)
     assert done.returncode == 0, done.stderr[-3000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["rows"] == [] and [r["steps"] for r in out["sampler_steps"]] == [2, 4]
     two, own = out["sampler_steps"]
     assert own["entropy"] == out["start_entropy"] and own["mean_q"] == out["start_mean_q"]
     assert two["entropy"] != own["entropy"] and two["entropy"] <= out["uniform_entropy"] + 1e-9
+    assert own["sampler"] == two["sampler"] == "ddpm"  # the fixture's own sampler
+    both = subprocess.run([*cmd[:4], "--sampler-steps", "2", "--samplers", "ddim,heun", *cmd[6:]], **run_kw)
+    assert both.returncode == 0, both.stderr[-3000:]
+    rows = json.loads(both.stdout.strip().splitlines()[-1])["sampler_steps"]
+    assert [(r["sampler"], r["steps"]) for r in rows] == [("ddim", 2), ("heun", 2)]
+    assert rows[0]["entropy"] != rows[1]["entropy"]  # two deterministic samplers of one network differ at T = 2
     bad = subprocess.run([*cmd[:4], "--sampler-steps", "0"], capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "--sampler-steps takes positive" in bad.stderr
+    bad = subprocess.run([*cmd[:4], "--samplers", "euler"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "--samplers takes ddim, heun or ddpm" in bad.stderr
 
 
 def test_make_q_is_the_min_of_the_target_critics():
