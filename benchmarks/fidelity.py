@@ -177,6 +177,14 @@ def adaptive_boltzmann(q_fn, key, d: int, M: int, stages: int = 4, uniform_share
     return (*boltzmann_estimate(q, logp), mean_q_uniform)
 
 
+def state_q(agent, critic, obs):
+    """Q(s, .) at one state ``obs`` (S,) by the critic target's ensemble rule (the min over a fixed subset of
+    ``critic``'s members; all of them at the defaults), the observation features computed once: (n, d) -> (n,)."""
+    h = nets.critic_obs_features(critic, obs[None])  # (E, 1, H)
+    key = jax.random.PRNGKey(0)  # the ensemble rule's subset
+    return lambda a: agent.q_reduce(nets.critic_head(critic, h, a, agent.loop_critics), key)
+
+
 def standard_error(x) -> float:
     """Standard error of the mean of ``x`` (sample std, ddof = 1, over sqrt(n)); NaN for fewer than two values."""
     x = np.asarray(x, np.float64)
@@ -410,13 +418,12 @@ class Fidelity:
     # --- the target itself ------------------------------------------------------------------------
     def _boltzmann_fn(self, M: int, chunk: int, stages: int):
         agent, d, alpha = self.agent, self.act_dim, self.alpha
-        qkey = jax.random.PRNGKey(0)  # the ensemble rule's subset (all critics at the defaults: their min)
 
         def one(tparams, obs, a_pi, key):  # a single state
-            h = nets.critic_obs_features(tparams, obs[None])  # (E, 1, H)
+            q = state_q(agent, tparams, obs)
 
             def q_over_alpha(a):  # (n, d) -> (n,)
-                return agent.q_reduce(nets.critic_head(tparams, h, a, agent.loop_critics), qkey) / alpha
+                return q(a) / alpha
 
             entropy, log_z, ess, mean_q, mean_q_u = adaptive_boltzmann(q_over_alpha, key, d, M, stages, chunk=chunk)
             return entropy, log_z, ess, q_over_alpha(a_pi[None])[0], mean_q, mean_q_u

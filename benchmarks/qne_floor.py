@@ -41,36 +41,28 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from maxentdp import networks as nets
 from maxentdp.learner import Learner
 from maxentdp.rundir import read_run_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fidelity import load_checkpoint, recent_indices, sample_entropy, standard_error  # noqa: E402
+from fidelity import load_checkpoint, recent_indices, sample_entropy, standard_error, state_q  # noqa: E402
 
 
 def make_q(agent, critic):
-    """Q of actions at one state by the rule QNE's weights use (the min of the target critics ``critic``), jitted:
-    (obs (S,), actions (n, d)) -> (n,)."""
-    key = jax.random.PRNGKey(0)  # the ensemble rule's subset (all critics at the defaults: their min)
-
-    @jax.jit
-    def q(obs, a):
-        h = nets.critic_obs_features(critic, obs[None])  # (E, 1, H)
-        return agent.q_reduce(nets.critic_head(critic, h, a, agent.loop_critics), key)
-
-    return q
+    """Q of actions at one state by the rule QNE's weights use (the min of the target critics ``critic``;
+    ``fidelity.state_q``), jitted: (obs (S,), actions (n, d)) -> (n,)."""
+    return jax.jit(lambda obs, a: state_q(agent, critic, obs)(a))
 
 
-def sampled_entropy(sample, actor, obs, samples: int, seed: int, q=None) -> tuple[float, float, float]:
+def sampled_entropy(sample, actor, obs, samples: int, seed: int, q) -> tuple[float, float, float]:
     """Mean and standard error over states of the marginal-sum entropy bound of ``samples`` actions drawn by
     ``sample`` (a jitted ``policy.sample``: (actor, obs, key) -> actions), and the mean over states of the sampled
-    actions' mean Q by ``q`` (``make_q``; nan without it)."""
+    actions' mean Q by ``q`` (``make_q``)."""
     h, qs = [], []
     for i in range(obs.shape[0]):
         a = sample(actor, jnp.broadcast_to(obs[i], (samples, obs.shape[1])), jax.random.PRNGKey(seed + i))
         h.append(sample_entropy(np.asarray(a))[0])
-        qs.append(float(jnp.mean(q(obs[i], a))) if q is not None else float("nan"))
+        qs.append(float(jnp.mean(q(obs[i], a))))
     return float(np.mean(h)), standard_error(h), float(np.mean(qs))
 
 
@@ -130,7 +122,7 @@ def main() -> None:
     p.add_argument(
         "--samplers",
         default=None,
-        help="comma-separated samplers (ddim, heun) for --sampler-steps; every sampler at every T (default: the "
+        help="comma-separated samplers (ddim, heun, ddpm) for --sampler-steps; every sampler at every T (default: the "
         "run's own)",
     )
     p.add_argument("--updates", type=int, default=1000, help="actor updates per target (0: the checkpoint only)")
@@ -142,12 +134,10 @@ def main() -> None:
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     ks = [int(k) for k in a.K.split(",")]
-    try:
-        steps = [int(x) for x in a.sampler_steps.split(",")] if a.sampler_steps else []
-    except ValueError:
-        steps = [0]
-    if any(T < 1 for T in steps) or a.updates < 0:
+    steps = a.sampler_steps.split(",") if a.sampler_steps else []
+    if not all(x.strip().isdigit() and int(x) >= 1 for x in steps) or a.updates < 0:
         raise SystemExit("--sampler-steps takes positive step counts and --updates a count >= 0.")
+    steps = [int(x) for x in steps]
     samplers = a.samplers.split(",") if a.samplers else []
     if any(x not in ("ddim", "heun", "ddpm") for x in samplers):
         raise SystemExit(f"--samplers takes ddim, heun or ddpm, comma-separated; got {a.samplers!r}.")
