@@ -496,8 +496,10 @@ class Fidelity:
         d, sampler, exact = self.act_dim, self.cfg.sampler, self.cfg.logprob_rule == "exact"
         squash = self.cfg.squash == "tanh"
         # the level grid the sampler's network evaluations use (heun: T + 1 levels, the others: T steps)
-        logsnr = dfn.logsnr_from_alpha_bar(dfn.sampler_levels(T)) if sampler == "heun" else dfn.sampler_logsnr(T)
-        flow = {"ddim": dfn.ddim_sample, "heun": dfn.heun_sample}.get(sampler)
+        sp = self.cfg.sampler_spacing
+        levels = dfn.sampler_levels(T, sp)
+        logsnr = dfn.logsnr_from_alpha_bar(levels if sampler == "heun" else levels[1:])
+        flow = {"ddim": dfn.ddim_sample, "heun": dfn.heun_sample, "dpm2m": dfn.dpm2m_sample}.get(sampler)
 
         def f(actor, obs, key):
             ks, kl = jax.random.split(key)
@@ -509,11 +511,11 @@ class Fidelity:
 
             with nets.matmul_precision("float32"):
                 if flow is None:
-                    a = dfn.ddpm_sample(eps_at(h_obs), ks, (*obs.shape[:-1], d), T)
+                    a = dfn.ddpm_sample(eps_at(h_obs), ks, (*obs.shape[:-1], d), T, sp)
                 else:
-                    a = flow(eps_at(h_obs), ks, (*obs.shape[:-1], d), T, False, squash)[0]
+                    a = flow(eps_at(h_obs), ks, (*obs.shape[:-1], d), T, False, squash, sp)[0]
                     if exact:  # the sampler's own density, of n_logp further draws (their Jacobians are the cost)
-                        return a, flow(eps_at(h_obs[:n_logp]), kl, (n_logp, d), T, True, squash)[1]
+                        return a, flow(eps_at(h_obs[:n_logp]), kl, (n_logp, d), T, True, squash, sp)[1]
             return a, self._logp_fn(ref_N, ref_T, "midpoint")(actor, obs[:n_logp], a[:n_logp], kl)
 
         return jax.jit(f)

@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from maxentdp import diffusion as dfn
 from maxentdp.learner import Learner
 from maxentdp.rundir import read_run_config
 
@@ -122,8 +123,14 @@ def main() -> None:
     p.add_argument(
         "--samplers",
         default=None,
-        help="comma-separated samplers (ddim, heun, ddpm) for --sampler-steps; every sampler at every T (default: the "
-        "run's own)",
+        help="comma-separated samplers (ddim, heun, dpm2m, ddpm) for --sampler-steps; every sampler at every T "
+        "(default: the run's own)",
+    )
+    p.add_argument(
+        "--spacings",
+        default=None,
+        help="comma-separated --sampler-spacing grids (t, logsnr) for --sampler-steps; every grid with every sampler "
+        "and T (default: the run's own)",
     )
     p.add_argument("--updates", type=int, default=1000, help="actor updates per target (0: the checkpoint only)")
     p.add_argument("--every", type=int, default=500, help="measure every this many updates")
@@ -139,8 +146,11 @@ def main() -> None:
         raise SystemExit("--sampler-steps takes positive step counts and --updates a count >= 0.")
     steps = [int(x) for x in steps]
     samplers = a.samplers.split(",") if a.samplers else []
-    if any(x not in ("ddim", "heun", "ddpm") for x in samplers):
-        raise SystemExit(f"--samplers takes ddim, heun or ddpm, comma-separated; got {a.samplers!r}.")
+    if any(x not in ("ddim", "heun", "dpm2m", "ddpm") for x in samplers):
+        raise SystemExit(f"--samplers takes ddim, heun, dpm2m or ddpm, comma-separated; got {a.samplers!r}.")
+    spacings = a.spacings.split(",") if a.spacings else []
+    if any(x not in dfn.SPACINGS for x in spacings):
+        raise SystemExit(f"--spacings takes {' or '.join(dfn.SPACINGS)}, comma-separated; got {a.spacings!r}.")
 
     cfg = read_run_config(a.run_dir).resolved()
     if cfg.algo != "maxentdp":
@@ -161,13 +171,17 @@ def main() -> None:
         flush=True,
     )
     by_steps = []
-    for sampler, T in [(x, T) for x in samplers or [cfg.sampler] for T in steps]:
-        other = Learner(dataclasses.replace(cfg, diffusion_steps=T, sampler=sampler), obs_dim, act_dim)
+    grid = [(x, g, T) for x in samplers or [cfg.sampler] for g in spacings or [cfg.sampler_spacing] for T in steps]
+    for sampler, spacing, T in grid:
+        over = dict(diffusion_steps=T, sampler=sampler, sampler_spacing=spacing)
+        other = Learner(dataclasses.replace(cfg, **over), obs_dim, act_dim)
         hT, seT, qT = sampled_entropy(jax.jit(other.policy.sample), st.actor, test_obs, a.samples, 1000 * a.seed, q)
-        by_steps.append({"sampler": sampler, "steps": T, "entropy": hT, "entropy_se": seT, "mean_q": qT})
+        by_steps.append(
+            {"sampler": sampler, "spacing": spacing, "steps": T, "entropy": hT, "entropy_se": seT, "mean_q": qT}
+        )
         print(
-            f"  the checkpoint's network sampled by {sampler} with T = {T:4d} steps: sampled entropy {hT:7.3f} +- "
-            f"{seT:.3f} | mean Q {qT:.3f}",
+            f"  the checkpoint's network sampled by {sampler} on the {spacing} grid with T = {T:4d} steps: sampled "
+            f"entropy {hT:7.3f} +- {seT:.3f} | mean Q {qT:.3f}",
             flush=True,
         )
     rows = []

@@ -20,7 +20,7 @@ def test_table_lists_every_option_and_preset_value():
     assert "| `--diffusion-steps` | 20 |  | 10 |  |  | integer ≥ 1 |  |" in table
     rule = (
         "| `--logprob-rule` | paper | midpoint | exact | midpoint |  | paper, midpoint, exact; "
-        "'exact' needs --sampler ddim or heun |"
+        "'exact' needs a deterministic --sampler (ddim, heun or dpm2m) |"
     )
     assert rule + "  |" in table
     assert "| `--critic-hidden` | 256,256 |  |  | 1024,1024 |  | comma-separated integers ≥ 1 |  |" in table

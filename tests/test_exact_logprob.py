@@ -149,17 +149,128 @@ def test_the_second_order_density_is_the_density_of_the_linear_map_it_computes()
     np.testing.assert_allclose(np.asarray(logp), want, rtol=1e-4, atol=1e-3)
 
 
+def gaussian_eps_grid(T, spacing):
+    """The exact denoiser of N(MU, diag SIGMA^2) at grid step i of ``spacing``'s grid (level i + 1)."""
+    ab = dfn.sampler_grid(T, spacing)[1]
+
+    def eps(x, i):
+        a = ab[i]
+        return jnp.sqrt(1 - a) * (x - jnp.sqrt(a) * MU) / (a * SIGMA**2 + 1 - a)
+
+    return eps
+
+
+def test_the_t_grid_is_the_paper_grid_and_the_logsnr_grid_shares_its_ends_with_even_steps():
+    """``sampler_levels(T, "t")`` is alpha_bar on linspace(1e-3, T_end) exactly (the paper's grid, bit for bit); the
+    log-SNR grid has the same two end levels and equal log-SNR steps between them."""
+    T = 10
+    t_grid = dfn.alpha_bar(jnp.linspace(dfn.T_MIN, dfn.T_END, T + 1))
+    np.testing.assert_array_equal(np.asarray(dfn.sampler_levels(T, "t")), np.asarray(t_grid))
+    np.testing.assert_array_equal(np.asarray(dfn.sampler_grid(T)[1]), np.asarray(t_grid[1:]))
+    lv = np.asarray(dfn.sampler_levels(T, "logsnr"), np.float64)
+    np.testing.assert_allclose(lv[[0, -1]], np.asarray(t_grid, np.float64)[[0, -1]], rtol=1e-4)  # float32 cos
+    steps = np.diff(np.log(lv / (1 - lv)))
+    np.testing.assert_allclose(steps, steps[0], rtol=1e-3)
+    assert steps[0] < 0  # level 0 is the cleanest
+    with pytest.raises(ValueError, match="spacing"):
+        dfn.sampler_levels(T, "karras")
+
+
+def test_the_multistep_sampler_has_the_true_entropy_at_ten_steps_on_the_logsnr_grid():
+    """DPM-Solver++(2M) at T = 10 on the log-SNR grid with the exact denoiser of the Gaussian: within 0.1 nats of
+    its entropy (measured: 0.06 nats wider), where DDIM on the same grid is 0.49 and on the t grid 0.76 nats
+    narrower (DDIM is first order; docs/algorithm.md §6b); the sample moments follow."""
+    T = 10
+    true_entropy = float(np.sum(0.5 * np.log(2 * math.pi * math.e * SIGMA**2)))
+    key, shape = jax.random.PRNGKey(0), (4000, 2)
+    a, logp, clipped = dfn.dpm2m_sample(gaussian_eps_grid(T, "logsnr"), key, shape, T, spacing="logsnr")
+    assert float(clipped.mean()) < 0.005
+    assert float(-logp.mean()) == pytest.approx(true_entropy, abs=0.1)
+    np.testing.assert_allclose(np.asarray(a).mean(0), MU, atol=0.02)
+    np.testing.assert_allclose(np.asarray(a).std(0), SIGMA, rtol=0.06)
+    for spacing, at_least in (("logsnr", 0.4), ("t", 0.6)):
+        _, lp, _ = dfn.ddim_sample(gaussian_eps_grid(T, spacing), key, shape, T, spacing=spacing)
+        assert true_entropy - float(-lp.mean()) > at_least
+
+
+@pytest.mark.parametrize("spacing", ["t", "logsnr"])
+def test_the_multistep_density_is_the_density_of_the_linear_map_it_computes(spacing):
+    """With a linear denoiser D(x) = kD x + bD each DPM-Solver++(2M) step is affine in the starting noise, through x
+    and the previous step's D alike: the output is N(c, A^2), computed here in float64 from the step's formula
+    (Lu et al. 2022b, Algorithm 2), and the returned log pi is that density at every returned sample."""
+    T = 8
+    lv = np.asarray(dfn.sampler_levels(T, spacing), np.float64)
+    m, sd = np.sqrt(lv), np.sqrt(1 - lv)
+    lam = np.log(m / sd)
+    x, prev, h_prev = (np.ones(2), np.zeros(2)), None, None  # (slope, shift) of x and of the previous D in z
+    for i in range(T - 1, -1, -1):
+        a = lv[i + 1]
+        den = a * SIGMA**2 + 1 - a
+        kd, bd = (1 - sd[i + 1] ** 2 / den) / m[i + 1], sd[i + 1] ** 2 * MU / den  # D = kd x + bd
+        d_now = (kd * x[0], kd * x[1] + bd)
+        h = lam[i] - lam[i + 1]
+        if prev is None:
+            D = d_now
+        else:
+            r = h_prev / h
+            D = tuple((1 + 1 / (2 * r)) * u - 1 / (2 * r) * v for u, v in zip(d_now, prev))
+        x = tuple(sd[i] / sd[i + 1] * u + m[i] * (1 - np.exp(-h)) * v for u, v in zip(x, D))
+        prev, h_prev = d_now, h
+    (A, c) = x
+    a, logp, _ = dfn.dpm2m_sample(gaussian_eps_grid(T, spacing), jax.random.PRNGKey(1), (50, 2), T, spacing=spacing)
+    y = np.asarray(a, np.float64)
+    want = np.sum(-0.5 * ((y - c) / A) ** 2 - np.log(np.abs(A)) - 0.5 * math.log(2 * math.pi), axis=-1)
+    np.testing.assert_allclose(np.asarray(logp), want, rtol=1e-4, atol=1e-3)
+
+
+def test_the_multistep_density_equals_the_jacobian_of_the_whole_sampler_for_a_nonlinear_network():
+    """For a nonlinear noise network the density carried through DPM-Solver++(2M)'s steps (whose Jacobians run
+    through the previous step's prediction too) equals log N(z) - log|det dA/dz| of the whole map z -> a, written
+    out here step by step and differentiated at once."""
+    d, T = 3, 5
+    w1 = jax.random.normal(jax.random.PRNGKey(2), (d + 1, 16)) * 0.7
+    w2 = jax.random.normal(jax.random.PRNGKey(3), (16, d)) * 0.3
+    lv = dfn.sampler_levels(T, "logsnr")
+    lsnr = dfn.logsnr_from_alpha_bar(lv[1:])
+
+    def eps(x, i):
+        h = jnp.tanh(jnp.concatenate([x, jnp.broadcast_to(lsnr[i] / 10, x.shape[:-1] + (1,))], -1) @ w1)
+        return h @ w2 + 0.5 * x
+
+    key = jax.random.PRNGKey(4)
+    a, logp, _ = dfn.dpm2m_sample(eps, key, (5, d), T, spacing="logsnr")
+    m, sd = jnp.sqrt(lv), jnp.sqrt(1 - lv)
+    lam = jnp.log(m / sd)
+
+    def whole(z1):  # one state's map z -> unclipped output
+        x, prev, h_prev = z1, None, None
+        for i in range(T - 1, -1, -1):
+            x0 = (x - sd[i + 1] * eps(x[None], i)[0]) / m[i + 1]
+            h = lam[i] - lam[i + 1]
+            D = x0 if prev is None else (1 + h / (2 * h_prev)) * x0 - h / (2 * h_prev) * prev
+            x, prev, h_prev = sd[i] / sd[i + 1] * x + m[i] * (1 - jnp.exp(-h)) * D, x0, h
+        return x
+
+    z = rng.normal(key, (5, d))  # the sampler's starting noise, redrawn from the same key
+    np.testing.assert_allclose(np.asarray(jnp.clip(jax.vmap(whole)(z), -1, 1)), np.asarray(a), rtol=1e-5, atol=1e-5)
+    ref = jax.vmap(
+        lambda z1: -0.5 * z1 @ z1 - 0.5 * d * math.log(2 * math.pi) - jnp.linalg.slogdet(jax.jacfwd(whole)(z1))[1]
+    )(z)
+    np.testing.assert_allclose(np.asarray(logp), np.asarray(ref), rtol=1e-4, atol=1e-4)
+
+
 def test_exact_rule_needs_a_deterministic_sampler():
     with pytest.raises(ConfigError, match="logprob-rule"):
         validate(make_config("paper", logprob_rule="exact"))
     validate(make_config("paper", logprob_rule="exact", sampler="ddim"))
     validate(make_config("paper", logprob_rule="exact", sampler="heun"))
+    validate(make_config("paper", logprob_rule="exact", sampler="dpm2m", sampler_spacing="logsnr"))
 
 
 @pytest.mark.slow  # ~27 s on 2 cores: beyond the fast tier's budget
-@pytest.mark.parametrize("sampler", ["ddim", "heun"])
+@pytest.mark.parametrize("sampler", ["ddim", "heun", "dpm2m"])
 def test_learner_trains_with_the_exact_rule_and_samples_what_it_scores(sampler):
-    agent, st, obs, k = tiny_pendulum_learner(sampler=sampler, logprob_rule="exact")
+    agent, st, obs, k = tiny_pendulum_learner(sampler=sampler, logprob_rule="exact", sampler_spacing="logsnr")
     a, logp = agent.policy.sample_logp(st.actor, obs, k, k)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(agent.policy.sample(st.actor, obs, k)))
     assert logp.shape == (8,) and bool(jnp.all(jnp.isfinite(logp)))

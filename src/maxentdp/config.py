@@ -485,17 +485,17 @@ RELATIONS = (
     ),
     Relation(
         "logprob_rule",
-        "'exact' needs --sampler ddim or heun",
-        lambda c: c.logprob_rule == "exact" and c.sampler not in ("ddim", "heun"),
+        "'exact' needs a deterministic --sampler (ddim, heun or dpm2m)",
+        lambda c: c.logprob_rule == "exact" and c.sampler == "ddpm",
         "the exact density is a deterministic sampler's, and --sampler is {sampler}",
-        "Add --sampler heun (or ddim), or pick --logprob-rule midpoint.",
+        "Add --sampler ddim (or heun, or dpm2m), or pick --logprob-rule midpoint.",
     ),
     Relation(
         "squash",
-        "'tanh' needs --sampler ddim or heun",
-        lambda c: c.squash == "tanh" and c.sampler not in ("ddim", "heun"),
+        "'tanh' needs a deterministic --sampler (ddim, heun or dpm2m)",
+        lambda c: c.squash == "tanh" and c.sampler == "ddpm",
         "DDPM clips its x0 estimate to the box, which has no meaning for u = atanh(a), and --sampler is {sampler}",
-        "Add --sampler heun (or ddim), or leave --squash out.",
+        "Add --sampler ddim (or heun, or dpm2m), or leave --squash out.",
     ),
     Relation(
         "squash",

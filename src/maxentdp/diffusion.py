@@ -34,14 +34,39 @@ def logsnr_from_alpha_bar(ab):
     return jnp.log(ab) - jnp.log1p(-ab)
 
 
-def sampler_grid(T: int):
-    """(alpha_bar_prev, alpha_bar) of steps i = 0..T-1 on ``t_i = linspace(1e-3, T_end, T+1)``."""
-    t = jnp.linspace(T_MIN, T_END, T + 1)
-    ab = alpha_bar(t)
+SPACINGS = ("t", "logsnr")
+
+
+def sampler_levels(T: int, spacing: str = "t"):
+    """alpha_bar at the T + 1 levels of the sampler grid, from the cleanest (level 0, t = 1e-3) to the noisiest
+    (level T, t = T_end); step i of the samplers goes from level i + 1 to level i (docs/algorithm.md §3).
+
+    ``spacing="t"``: the levels evenly spaced in the cosine schedule's time, ``t_j = linspace(1e-3, T_end, T+1)``
+    (the paper's grid). ``spacing="logsnr"``: the same two end levels, and the levels in between evenly spaced in
+    the log-SNR log(ab / (1 - ab)), the grid of DPM-Solver (Lu et al. 2022a): every step then shrinks the
+    noise scale sqrt((1 - ab) / ab) by the same factor, so a few-step sampler spends as many steps where that
+    scale is below a narrow policy's width as above it. Either grid is a constant of the compiled sampler."""
+    if spacing == "t":
+        return alpha_bar(jnp.linspace(T_MIN, T_END, T + 1))
+    if spacing != "logsnr":
+        raise ValueError(f"spacing must be one of {SPACINGS}, got {spacing!r}")
+    # in float64 on the host: log-SNR = -log(1/ab - 1) = -log(expm1(-2 log m(t))) keeps the clean end exact
+    ends = [-math.log(math.expm1(-2.0 * _log_mean_coeff_host(t))) for t in (T_MIN, T_END)]
+    return jnp.asarray([1.0 / (1.0 + math.exp(-(ends[0] + j / T * (ends[1] - ends[0])))) for j in range(T + 1)])
+
+
+def _log_mean_coeff_host(t: float) -> float:
+    """:func:`log_mean_coeff` in float64 on the host."""
+    return math.log(math.cos((t + S) / (1 + S) * math.pi / 2)) - math.log(math.cos(S / (1 + S) * math.pi / 2))
+
+
+def sampler_grid(T: int, spacing: str = "t"):
+    """(alpha_bar_prev, alpha_bar) of steps i = 0..T-1: the levels i and i + 1 of :func:`sampler_levels`."""
+    ab = sampler_levels(T, spacing)
     return ab[:-1], ab[1:]
 
 
-def ddpm_sample(eps_fn, key, shape, T: int):
+def ddpm_sample(eps_fn, key, shape, T: int, spacing: str = "t"):
     """DDPM ancestral sampling with x0 clipping (Ho et al. 2020; docs/algorithm.md §3).
 
     ``eps_fn(a_t, i)`` predicts the noise at grid step ``i`` (an int32 tracer); ``shape`` is
@@ -65,7 +90,7 @@ def ddpm_sample(eps_fn, key, shape, T: int):
     return jnp.clip(x, -1.0, 1.0)
 
 
-def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool = False):
+def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool = False, spacing: str = "t"):
     """Deterministic DDIM sampling and the exact log-density of its output (docs/algorithm.md §6b).
 
     DDIM with eta = 0 (Song, Meng and Ermon 2021, Eq. 12) on the sampler grid of :func:`ddpm_sample`:
@@ -81,9 +106,9 @@ def ddim_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool
     the density is that of the unclipped output (the fraction clipped is the third result).
     ``eps_fn(x, i)`` as in :func:`ddpm_sample`; shape ``(..., d)`` -> (a, log pi (...), clipped (...)).
     ``with_logp=False`` skips the Jacobians (log pi is then None). ``squash=True`` returns tanh of the output and
-    its density instead (:func:`_flow`; docs/algorithm.md §6c).
+    its density instead (:func:`_flow`; docs/algorithm.md §6c). ``spacing``: the grid of :func:`sampler_levels`.
     """
-    ab_prev, ab = sampler_grid(T)
+    ab_prev, ab = sampler_grid(T, spacing)
 
     def step(x, i):
         a, ap = ab[i], ab_prev[i]
@@ -122,20 +147,19 @@ def _flow(step, key, shape, T: int, with_logp: bool, squash: bool = False):
         return (y, logp - jnp.linalg.slogdet(jac)[1]), None
 
     (x, logp), _ = jax.lax.scan(scan_step, (x, logp), jnp.arange(T - 1, -1, -1))
+    return _flow_output(x, logp if with_logp else None, squash)
+
+
+def _flow_output(x, logp, squash: bool):
+    """A deterministic sampler's output x and its log-density (or None) -> (action, log pi or None, clipped): x
+    clipped to the box, or with ``squash`` tanh(x) and the density through tanh (see :func:`_flow`)."""
     if squash:
         a = jnp.tanh(x)
-        return a, (logp - tanh_log_det(x) if with_logp else None), jnp.any(jnp.abs(a) >= 1.0, axis=-1)
-    clipped = jnp.any(jnp.abs(x) > 1.0, axis=-1)
-    return jnp.clip(x, -1.0, 1.0), (logp if with_logp else None), clipped
+        return a, (None if logp is None else logp - tanh_log_det(x)), jnp.any(jnp.abs(a) >= 1.0, axis=-1)
+    return jnp.clip(x, -1.0, 1.0), logp, jnp.any(jnp.abs(x) > 1.0, axis=-1)
 
 
-def sampler_levels(T: int):
-    """alpha_bar at the T + 1 levels of the sampler grid, from the cleanest: level j = alpha_bar(t_j); step i of
-    :func:`ddpm_sample` goes from level i + 1 to level i."""
-    return alpha_bar(jnp.linspace(T_MIN, T_END, T + 1))
-
-
-def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool = False):
+def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool = False, spacing: str = "t"):
     """Deterministic second-order sampling and the exact log-density of its output (docs/algorithm.md §6b).
 
     Heun's method on the probability-flow ODE in DDIM's coordinates (Karras et al. 2022, Algorithm 1: in
@@ -147,8 +171,8 @@ def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool
     evaluations. Two network evaluations per step; with an exact Gaussian denoiser its output is within 0.1
     nats of the Gaussian's entropy at T = 20, where DDIM's is 0.36 nats narrower (tests/test_exact_logprob.py).
     shape ``(..., d)`` -> (a clipped to [-1, 1], log pi (...) of the unclipped output or None, clipped (...));
-    ``squash`` as in :func:`ddim_sample`."""
-    levels = sampler_levels(T)
+    ``squash`` and ``spacing`` as in :func:`ddim_sample`."""
+    levels = sampler_levels(T, spacing)
 
     def step(x, i):
         a, ap = levels[i + 1], levels[i]
@@ -162,9 +186,67 @@ def heun_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool
     return _flow(step, key, shape, T, with_logp, squash)
 
 
-def sampler_logsnr(T: int):
+def dpm2m_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: bool = False, spacing: str = "t"):
+    """Deterministic multistep second-order sampling and the exact log-density of its output (docs/algorithm.md §6b).
+
+    DPM-Solver++(2M) (Lu et al. 2022b, Algorithm 2) on the probability-flow ODE, in the data prediction
+    ``D(x, i) = (x - sqrt(1 - ab) eps(x, i)) / sqrt(ab)``, one network evaluation per step like DDIM: with
+    ``s = sqrt(1 - ab)``, ``m = sqrt(ab)`` and ``l = log(m / s)`` at the levels of :func:`sampler_levels`, step i
+    from level i + 1 to level i is
+
+        x <- (s_i / s_{i+1}) x - m_i (exp(-h_i) - 1) D_i,   h_i = l_i - l_{i+1},
+        D_i = (1 + 1/(2 r_i)) D(x, i) - 1/(2 r_i) D_prev,   r_i = h_{i+1} / h_i,
+
+    with D_prev the previous step's D(x, i + 1) and D_i = D(x, i) on the first step (which is then DDIM's step);
+    the last step is second order too. With the exact denoiser of a Gaussian of any width on the log-SNR grid, its
+    output at T = 10 is within 0.04 nats per dimension of the Gaussian's entropy, where DDIM's is 0.24 (log-SNR
+    grid) and 0.3-0.9 (the t grid) narrower (tests/test_exact_logprob.py). The step depends on the previous
+    state through D_prev, so the density is the change of variables through the whole map x_T -> x_0, whose
+    d x d Jacobians dx/dx_T and dD_prev/dx_T are carried forward (d forward-mode products of the network per
+    step, as for DDIM): log pi = log N(x_T; 0, I) - log |det dx_0/dx_T|. ``eps_fn(x, i)`` as in
+    :func:`ddim_sample` (grid step i: level i + 1); ``squash`` and ``spacing`` as there."""
+    levels = sampler_levels(T, spacing)
+    m, sd = jnp.sqrt(levels), jnp.sqrt(1.0 - levels)
+    lam = jnp.log(m) - jnp.log(sd)
+    h = lam[:-1] - lam[1:]  # h[i] > 0: step i's increase of lambda
+    r = jnp.concatenate([h[1:] / h[:-1], jnp.ones(1)])  # r[i] = h[i+1] / h[i]; unused on the first step, i = T-1
+    first = jnp.arange(T) == T - 1
+    c_new = jnp.where(first, 1.0, 1.0 + 0.5 / r)
+    c_old = jnp.where(first, 0.0, 0.5 / r)
+    decay, gain = sd[:-1] / sd[1:], -m[:-1] * jnp.expm1(-h)  # x <- decay x + gain D
+
+    def denoise(x, i):
+        return (x - sd[i + 1] * eps_fn(x, i)) / m[i + 1]
+
+    d = shape[-1]
+    x = rng.normal(key, shape)
+    logp0 = jnp.sum(-0.5 * x * x, axis=-1) - 0.5 * d * math.log(2 * math.pi)
+
+    def step(x, prev, i):
+        x0 = denoise(x, i)  # the value as computed without the Jacobian, so that both paths sample the same actions
+        return decay[i] * x + gain[i] * (c_new[i] * x0 - c_old[i] * prev), x0
+
+    def scan_step(carry, i):
+        y, x0 = step(*carry[:2], i)
+        if not with_logp:
+            return (y, x0), None
+        x, _, jx, jprev = carry
+        cols = _jacobian_columns(lambda x: denoise(x, i), x)[1]  # (d_in, ..., d_out): dD/dx by columns
+        jd = jnp.moveaxis(cols, 0, -1) @ jx  # dD/dx_T = dD/dx . dx/dx_T
+        return (y, x0, decay[i] * jx + gain[i] * (c_new[i] * jd - c_old[i] * jprev), jd), None
+
+    carry = (x, jnp.zeros_like(x))
+    if with_logp:
+        eye = jnp.broadcast_to(jnp.eye(d, dtype=x.dtype), (*shape, d))  # dx_T/dx_T, (..., d_out, d_in)
+        carry = (*carry, eye, jnp.zeros_like(eye))
+    out, _ = jax.lax.scan(scan_step, carry, jnp.arange(T - 1, -1, -1))
+    logp = logp0 - jnp.linalg.slogdet(out[2])[1] if with_logp else None
+    return _flow_output(out[0], logp, squash)
+
+
+def sampler_logsnr(T: int, spacing: str = "t"):
     """log-SNR at which :func:`ddpm_sample` evaluates step i (the ``alpha_bar`` end of the step)."""
-    return logsnr_from_alpha_bar(sampler_grid(T)[1])
+    return logsnr_from_alpha_bar(sampler_grid(T, spacing)[1])
 
 
 # --------------------------------------------------------------------------------------------

@@ -83,18 +83,29 @@ class DiffusionOptions:
     logprob_rule: str = option(
         "paper",
         "Quadrature of the log-probability estimate: 'paper' (each interval at one end, Dong et al.'s rule) or "
-        "'midpoint' (midpoints of an even log-SNR grid; far less biased); or 'exact' (with --sampler ddim or heun: "
-        "the change of variables through the deterministic sampler, docs/algorithm.md §6b).",
+        "'midpoint' (midpoints of an even log-SNR grid; far less biased); or 'exact' (with --sampler ddim, heun or "
+        "dpm2m: the change of variables through the deterministic sampler, docs/algorithm.md §6b).",
         GROUP,
         choices=("paper", "midpoint", "exact"),
     )
     sampler: str = option(
         "ddpm",
         "Action sampler: 'ddpm' (ancestral with x0 clipping, the paper's), 'ddim' (deterministic, Song, Meng and "
-        "Ermon 2021) or 'heun' (deterministic, second order: Heun's method on the probability-flow ODE, Karras et "
-        "al. 2022; two network evaluations per step); the same noise network and grid.",
+        "Ermon 2021), 'heun' (deterministic, second order: Heun's method on the probability-flow ODE, Karras et "
+        "al. 2022; two network evaluations per step) or 'dpm2m' (deterministic, second order with one network "
+        "evaluation per step: DPM-Solver++(2M), Lu et al. 2022b; best with --sampler-spacing logsnr); the same noise "
+        "network.",
         GROUP,
-        choices=("ddpm", "ddim", "heun"),
+        choices=("ddpm", "ddim", "heun", "dpm2m"),
+    )
+    sampler_spacing: str = option(
+        "t",
+        "Where the sampler's T steps lie between the grid's two end levels: 't' (evenly in the cosine schedule's "
+        "time, the paper's grid) or 'logsnr' (evenly in the log-SNR, DPM-Solver's grid, Lu et al. 2022a: as many "
+        "steps at the low noise levels that set a narrow policy's width as at the high ones; docs/algorithm.md §1, "
+        "§6b).",
+        GROUP,
+        choices=("t", "logsnr"),
     )
     squash: str = option(
         "clip",

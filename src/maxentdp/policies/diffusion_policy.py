@@ -41,29 +41,33 @@ class DiffusionPolicy:
         """The noise network at the sampler's grid step i: (x, i) -> eps, the state and time parts computed once."""
         T, d = self.opts.diffusion_steps, self.act_dim
         h_obs = nets.noise_obs_features(params, obs, d)  # (B, H)
-        h_t = nets.noise_time_features(params, dfn.sampler_logsnr(T), d)  # (T, H)
+        h_t = nets.noise_time_features(params, dfn.sampler_logsnr(T, self.opts.sampler_spacing), d)  # (T, H)
         return lambda x, i: nets.noise_head(params, h_obs + h_t[i], x)
 
     def _eps_level_fn(self, params, obs):
         """The noise network at level j (0..T) of the sampler grid (``diffusion.heun_sample``): (x, j) -> eps."""
         T, d = self.opts.diffusion_steps, self.act_dim
         h_obs = nets.noise_obs_features(params, obs, d)
-        h_t = nets.noise_time_features(params, dfn.logsnr_from_alpha_bar(dfn.sampler_levels(T)), d)  # (T + 1, H)
+        levels = dfn.sampler_levels(T, self.opts.sampler_spacing)
+        h_t = nets.noise_time_features(params, dfn.logsnr_from_alpha_bar(levels), d)  # (T + 1, H)
         return lambda x, j: nets.noise_head(params, h_obs + h_t[j], x)
 
     def _deterministic(self, params, obs, key, with_logp: bool):
-        """``--sampler ddim`` or ``heun``: (a, exact log pi or None)."""
-        T, shape, sq = self.opts.diffusion_steps, (*obs.shape[:-1], self.act_dim), self.squash
-        if self.opts.sampler == "heun":
-            return dfn.heun_sample(self._eps_level_fn(params, obs), key, shape, T, with_logp, sq)[:2]
-        return dfn.ddim_sample(self._eps_fn(params, obs), key, shape, T, with_logp, sq)[:2]
+        """``--sampler ddim``, ``heun`` or ``dpm2m``: (a, exact log pi or None)."""
+        o, shape, sq = self.opts, (*obs.shape[:-1], self.act_dim), self.squash
+        T, sp = o.diffusion_steps, o.sampler_spacing
+        if o.sampler == "heun":
+            return dfn.heun_sample(self._eps_level_fn(params, obs), key, shape, T, with_logp, sq, sp)[:2]
+        flow = dfn.dpm2m_sample if o.sampler == "dpm2m" else dfn.ddim_sample
+        return flow(self._eps_fn(params, obs), key, shape, T, with_logp, sq, sp)[:2]
 
     def sample(self, params, obs, key):
-        """a ~ pi(.|s) by DDPM with x0 clipping, or deterministically (``--sampler ddim|heun``); (B, S) -> (B, d)."""
+        """a ~ pi(.|s) by DDPM with x0 clipping, or deterministically (``--sampler ddim|heun|dpm2m``); (B, S) ->
+        (B, d)."""
         if self.opts.sampler != "ddpm":
             return self._deterministic(params, obs, key, with_logp=False)[0]
         T, shape = self.opts.diffusion_steps, (*obs.shape[:-1], self.act_dim)
-        return dfn.ddpm_sample(self._eps_fn(params, obs), key, shape, T)
+        return dfn.ddpm_sample(self._eps_fn(params, obs), key, shape, T, self.opts.sampler_spacing)
 
     def log_prob(self, params, obs, a, key):
         """log pi(a|s) of given actions by the paper's Eq. 7 (``--logprob-rule exact`` applies to the sampler's own
@@ -84,7 +88,8 @@ class DiffusionPolicy:
 
     def sample_logp(self, params, obs, key, logp_key):
         """a ~ pi(.|s) by the sampler and log pi(a|s): by Eq. 7 with ``logp_key``, or with ``--logprob-rule exact``
-        the deterministic sampler's exact density of its own sample (``diffusion.ddim_sample``, ``heun_sample``)."""
+        the deterministic sampler's exact density of its own sample (``diffusion.ddim_sample``, ``heun_sample``,
+        ``dpm2m_sample``)."""
         if self.opts.logprob_rule == "exact":
             return self._deterministic(params, obs, key, with_logp=True)
         a = self.sample(params, obs, key)
