@@ -13,7 +13,8 @@ measured side by side compare). The configurations:
 * ``lite --sampler ddim|heun --logprob-rule exact``: the exact log-density in place of Eq. 7's estimate; with
   ``--squash tanh`` (docs/algorithm.md §6c) at the run's T = 20 sampler steps and at T = 10 (T (d + 1) network
   evaluations for a next action and its density: at T = 10 on Hopper's d = 3, `lite`'s 20 for the sample and
-  N T_lp = 20 for Eq. 7);
+  N T_lp = 20 for Eq. 7), and at T = 10 on the log-SNR grid by DDIM and by DPM-Solver++(2M) (``--sampler dpm2m``:
+  the same network evaluations, plus d x d Jacobian products carried through the steps);
 * ``lite --actor-target qne-mix|qsm|idem``: QNE with the mixture proposal (docs/algorithm.md §5b) and the
   authors' two other targets (§5).
 """
@@ -25,6 +26,7 @@ import json
 
 from update_step import bench_env
 
+EXACT_T10 = {"logprob_rule": "exact", "squash": "tanh", "diffusion_steps": 10}
 CONFIGS = [
     ("lite", "lite", {}),
     ("lite sac", "lite", {"algo": "sac"}),
@@ -38,6 +40,14 @@ CONFIGS = [
         "lite",
         {"sampler": "ddim", "logprob_rule": "exact", "squash": "tanh", "diffusion_steps": 10},
     ),
+    *[
+        (
+            f"lite {x} exact tanh T=10 logsnr",
+            "lite",
+            {**EXACT_T10, "sampler": x, "sampler_spacing": "logsnr"},
+        )
+        for x in ("ddim", "dpm2m")
+    ],
     ("lite qne-mix", "lite", {"actor_target": "qne-mix"}),
     ("lite qsm", "lite", {"actor_target": "qsm"}),
     ("lite idem", "lite", {"actor_target": "idem"}),
