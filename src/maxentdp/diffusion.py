@@ -198,9 +198,10 @@ def dpm2m_sample(eps_fn, key, shape, T: int, with_logp: bool = True, squash: boo
         D_i = (1 + 1/(2 r_i)) D(x, i) - 1/(2 r_i) D_prev,   r_i = h_{i+1} / h_i,
 
     with D_prev the previous step's D(x, i + 1) and D_i = D(x, i) on the first step (which is then DDIM's step);
-    the last step is second order too. With the exact denoiser of a Gaussian of any width on the log-SNR grid, its
-    output at T = 10 is within 0.04 nats per dimension of the Gaussian's entropy, where DDIM's is 0.24 (log-SNR
-    grid) and 0.3-0.9 (the t grid) narrower (tests/test_exact_logprob.py). The step depends on the previous
+    the last step is second order too. With the exact denoiser of a Gaussian of width 0.02-1 on the log-SNR grid,
+    its output at T = 10 is within 0.04 nats per dimension of the Gaussian's entropy, where DDIM's is 0.17-0.25
+    narrower on that grid and 0.6-0.9 on the t grid at widths 0.02-0.1 (docs/algorithm.md §6b;
+    tests/test_exact_logprob.py). The step depends on the previous
     state through D_prev, so the density is the change of variables through the whole map x_T -> x_0, whose
     d x d Jacobians dx/dx_T and dD_prev/dx_T are carried forward (d forward-mode products of the network per
     step, as for DDIM): log pi = log N(x_T; 0, I) - log |det dx_0/dx_T|. ``eps_fn(x, i)`` as in
