@@ -66,7 +66,9 @@ def test_qne_floor_samples_the_checkpoint_with_other_step_counts(tmp_path):
     bad = subprocess.run([*cmd[:4], "--sampler-steps", "0"], capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "--sampler-steps takes positive" in bad.stderr
     bad = subprocess.run([*cmd[:4], "--samplers", "euler"], capture_output=True, text=True, timeout=120)
-    assert bad.returncode != 0 and "--samplers takes ddim, heun or ddpm" in bad.stderr
+    assert bad.returncode != 0 and "--samplers takes ddim, heun, dpm2m or ddpm" in bad.stderr
+    bad = subprocess.run([*cmd[:4], "--spacings", "t,cosine"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "--spacings takes t or logsnr" in bad.stderr and "'t,cosine'" in bad.stderr
 
 
 def test_make_q_is_the_min_of_the_target_critics():
